@@ -1,0 +1,56 @@
+# Face Tissue: `make demo` runs the main job, `make test` runs the tests.
+# Both create or reuse .venv (Python 3.11, as the bpy module needs) from pinned requirements.
+
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+BLENDER ?= blender
+# Any Python 3.11+ runs the build tools (inside Blender's chroot too).
+TOOLS_PYTHON ?= $(if $(wildcard $(PY)),$(PY),python3)
+CT ?=
+DEMO_ARGS := $(if $(CT),--ct "$(CT)",)
+
+.PHONY: all venv test test-blender demo build bench lint clean
+
+all: test
+
+$(VENV)/.installed: requirements.txt constraints.txt
+	@command -v $(PYTHON) >/dev/null 2>&1 || { \
+	  echo "Python 3.11 is needed (the bpy module from PyPI requires exactly 3.11)."; \
+	  echo "Install it: 'apt-get install python3.11 python3.11-venv' (Debian/Ubuntu),"; \
+	  echo "'pyenv install 3.11' or python.org; or run: make PYTHON=/path/to/python3.11"; \
+	  exit 1; }
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || { \
+	  echo "$(PYTHON) is not Python 3.11: run make PYTHON=/path/to/python3.11"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt -c constraints.txt
+	touch $@
+
+venv: $(VENV)/.installed
+
+test: venv
+	$(PY) -m pytest tests
+
+# The Blender-side tests inside a real Blender binary, with the extension installed
+# from the zip built for this machine's platform: BLENDER=/path/to/blender make test-blender
+test-blender:
+	$(TOOLS_PYTHON) tools/build.py --platform linux-x64 --cli "$(BLENDER) --command extension"
+	HOME=$$(mktemp -d) $(BLENDER) -b --factory-startup --python-exit-code 1 \
+	  --python tests/blender_session.py -- $$(ls dist/facetissue-*-linux_x64.zip | tail -1) tests
+
+demo: venv
+	$(PY) demo/run_demo.py $(DEMO_ARGS)
+
+build: venv
+	$(PY) tools/build.py
+
+bench: venv
+	$(PY) -m pip install --quiet -r bench/requirements.txt -c constraints.txt
+	$(PY) bench/bench_ct_import.py
+
+lint: venv
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf dist demo/out .pytest_cache

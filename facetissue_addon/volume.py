@@ -1,0 +1,296 @@
+"""CT volumes in one frame: Hounsfield units on a grid placed in DICOM patient space.
+
+World coordinates are DICOM patient coordinates (LPS) in metres: +X patient
+left, +Y posterior, +Z superior. Every reader converts its header to that frame
+and keeps origin, direction and full HU precision.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FaceTissueError
+from .progress import Progress, Step
+
+MM = 0.001  # metres per millimetre
+
+NRRD_SUFFIXES = (".nrrd", ".nhdr")
+NIFTI_SUFFIXES = (".nii", ".nii.gz")
+TIFF_SUFFIXES = (".tif", ".tiff")
+
+# Processing holds the volume plus a few slabs of float32; refuse a volume
+# whose int16 copy would not leave room for that.
+WORKING_SET_FACTOR = 1.5
+
+
+@dataclass
+class Volume:
+    """HU samples ``hu[a0, a1, a2]`` and the affine from array index to world metres.
+
+    For DICOM the axes are (slice, row, column). ``index_to_world`` maps a
+    homogeneous index column vector (a0, a1, a2, 1) to LPS metres.
+    """
+
+    hu: np.ndarray
+    index_to_world: np.ndarray
+    source: str
+    description: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.hu.shape)
+
+    @property
+    def spacing_mm(self) -> np.ndarray:
+        return np.linalg.norm(self.index_to_world[:3, :3], axis=0) / MM
+
+    def to_world(self, ijk: np.ndarray) -> np.ndarray:
+        """Array-index coordinates (N, 3) to world metres (N, 3)."""
+        a = self.index_to_world
+        return ijk @ a[:3, :3].T + a[:3, 3]
+
+    def summary(self) -> str:
+        s = self.spacing_mm
+        shape = "x".join(str(n) for n in self.shape[::-1])
+        return (f"{self.description or os.path.basename(self.source)}: {shape} voxels, "
+                f"{s[2]:.3g} x {s[1]:.3g} x {s[0]:.3g} mm, "
+                f"HU {float(self.hu.min()):.0f}..{float(self.hu.max()):.0f}")
+
+
+def available_memory() -> int | None:
+    """Bytes the system can still give us, or None where it can't be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    if hasattr(os, "sysconf"):
+        try:
+            return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError):
+            pass
+    return None
+
+
+def check_fits_in_memory(shape, itemsize: int, source: str, limit: int | None = None) -> None:
+    """Refuse, before allocating, a volume that would not fit while being processed."""
+    need = int(np.prod(shape, dtype=np.int64)) * itemsize
+    limit = available_memory() if limit is None else limit
+    if limit is not None and need * WORKING_SET_FACTOR > limit:
+        dims = "x".join(str(int(n)) for n in shape[::-1])
+        raise FaceTissueError(
+            f"{source}: the volume is too big for memory: {dims} voxels need "
+            f"{need / 2**30:.2f} GiB ({need * WORKING_SET_FACTOR / 2**30:.2f} GiB while processing) "
+            f"and only {limit / 2**30:.2f} GiB are available. Crop or downsample the scan first.")
+
+
+def store_hu(values: np.ndarray, slope: float = 1.0, intercept: float = 0.0) -> np.ndarray:
+    """Rescale to HU, in int16 when that is exact, float32 when it is not."""
+    exact_int = (float(slope).is_integer() and float(intercept).is_integer()
+                 and np.issubdtype(values.dtype, np.integer))
+    if exact_int:
+        lo = int(values.min()) * slope + intercept if values.size else 0
+        hi = int(values.max()) * slope + intercept if values.size else 0
+        lo, hi = min(lo, hi), max(lo, hi)
+        if lo >= -32768 and hi <= 32767:
+            out = values.astype(np.int16 if values.dtype != np.int16 else values.dtype, copy=False)
+            if slope != 1 or intercept != 0:
+                # in int32 so the product cannot wrap before it is back in range
+                out = (values.astype(np.int32) * int(slope) + int(intercept)).astype(np.int16)
+            return out
+    return (values.astype(np.float32) * np.float32(slope) + np.float32(intercept)).astype(
+        np.float32, copy=False)
+
+
+def _unsigned_to_hu(vol: Volume) -> None:
+    """Files without a rescale that store raw unsigned CT numbers (air near 0)."""
+    hu = vol.hu
+    if hu.size == 0 or float(hu.min()) < 0:
+        return
+    sample = hu[:: max(1, hu.shape[0] // 16)]
+    if np.percentile(sample, 5) < 200 and float(hu.max()) > 1000:
+        vol.hu = store_hu(hu, 1.0, -1024.0)
+        vol.notes.append("values have no HU rescale and look unsigned (air near 0): "
+                         "converted with HU = value - 1024")
+
+
+def _lps_affine(directions_mm: np.ndarray, origin_mm: np.ndarray) -> np.ndarray:
+    """4x4 affine from index to LPS metres; columns of ``directions_mm`` are the axis steps."""
+    a = np.eye(4)
+    a[:3, :3] = directions_mm * MM
+    a[:3, 3] = origin_mm * MM
+    return a
+
+
+# Space names in NRRD headers, as the sign flip that takes them to LPS.
+_NRRD_SPACES = {
+    "left-posterior-superior": (1, 1, 1), "lps": (1, 1, 1),
+    "right-anterior-superior": (-1, -1, 1), "ras": (-1, -1, 1),
+    "left-anterior-superior": (1, -1, 1), "las": (1, -1, 1),
+    "scanner-xyz": (1, 1, 1), "3d-right-handed": (1, 1, 1),
+}
+
+
+def read_nrrd(path: str, memory_limit: int | None = None) -> Volume:
+    import nrrd
+
+    try:
+        header = nrrd.read_header(path)
+    except (nrrd.NRRDError, OSError, UnicodeDecodeError, ValueError) as e:
+        raise FaceTissueError(f"{path}: not a readable NRRD header ({e})") from e
+    sizes = [int(s) for s in header.get("sizes", [])]
+    if header.get("dimension") != 3 or len(sizes) != 3:
+        raise FaceTissueError(f"{path}: expected a 3D NRRD volume, found sizes {sizes}")
+    floating = any(w in str(header.get("type", "")) for w in ("float", "double"))
+    check_fits_in_memory(sizes[::-1], 4 if floating else 2, path, memory_limit)
+    try:
+        data, header = nrrd.read(path, index_order="C")
+    except (nrrd.NRRDError, OSError, ValueError, EOFError, gzip.BadGzipFile) as e:
+        raise FaceTissueError(f"{path}: corrupt or truncated NRRD data ({e})") from e
+    notes = []
+    space = str(header.get("space", "")).lower()
+    if "space directions" in header:
+        dirs = np.array(header["space directions"], dtype=float)  # one row per axis, file order
+        if dirs.shape != (3, 3) or not np.all(np.isfinite(dirs)):
+            raise FaceTissueError(f"{path}: space directions {dirs.tolist()} are not a 3x3 matrix")
+    else:
+        spacings = header.get("spacings")
+        if spacings is None:
+            spacings = [1.0, 1.0, 1.0]
+            notes.append("no voxel size in the header: assuming 1 mm")
+        dirs = np.diag(np.asarray(spacings, dtype=float))
+    if space not in _NRRD_SPACES:
+        notes.append(f"space {space or '(none)'} is not anatomical: assuming LPS axes")
+    flip = np.array(_NRRD_SPACES.get(space, (1, 1, 1)), dtype=float)
+    origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=float)
+    # C order reverses the axes: array axis 0 is the file's last (slowest) axis.
+    directions = (dirs[::-1] * flip).T
+    vol = Volume(store_hu(data), _lps_affine(directions, origin * flip), path,
+                 os.path.basename(path), notes)
+    _unsigned_to_hu(vol)
+    return vol
+
+
+def read_nifti(path: str, memory_limit: int | None = None) -> Volume:
+    import nibabel as nib
+    from nibabel.filebasedimages import ImageFileError
+
+    try:
+        img = nib.load(path)
+    except (ImageFileError, OSError, ValueError, EOFError, gzip.BadGzipFile) as e:
+        raise FaceTissueError(f"{path}: not a readable NIfTI file ({e})") from e
+    shape = img.shape
+    if len(shape) != 3 and not (len(shape) == 4 and shape[3] == 1):
+        raise FaceTissueError(f"{path}: expected a 3D volume, found shape {shape}")
+    check_fits_in_memory(shape[:3][::-1], 2, path, memory_limit)
+    slope, inter = img.dataobj.slope, img.dataobj.inter
+    try:
+        raw = np.asanyarray(img.dataobj.get_unscaled()).reshape(shape[:3])
+    except (OSError, ValueError, EOFError, gzip.BadGzipFile) as e:
+        raise FaceTissueError(f"{path}: corrupt or truncated NIfTI data ({e})") from e
+    slope = 1.0 if slope is None or not np.isfinite(slope) or slope == 0 else float(slope)
+    inter = 0.0 if inter is None or not np.isfinite(inter) else float(inter)
+    notes = []
+    if img.header.get("sform_code", 0) == 0 and img.header.get("qform_code", 0) == 0:
+        notes.append("no sform or qform in the header: axes from voxel sizes only")
+    ras = img.affine
+    to_lps = np.diag([-1.0, -1.0, 1.0, 1.0])
+    lps = to_lps @ ras
+    # Reverse the axes so the slowest (k) axis is array axis 0, as for DICOM.
+    directions = lps[:3, :3][:, ::-1]
+    hu = store_hu(np.ascontiguousarray(raw.T), slope, inter)
+    vol = Volume(hu, _lps_affine(directions, lps[:3, 3]), path, os.path.basename(path), notes)
+    if slope == 1.0 and inter == 0.0:
+        _unsigned_to_hu(vol)
+    return vol
+
+
+def read_tiff(path: str, memory_limit: int | None = None) -> Volume:
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            series = tif.series[0]
+            shape = series.shape
+            if len(shape) != 3:
+                raise FaceTissueError(
+                    f"{path}: expected a multi-page greyscale TIFF stack, found shape {shape}")
+            check_fits_in_memory(shape, 2, path, memory_limit)
+            data = series.asarray()
+            ij = tif.imagej_metadata or {}
+            page = tif.pages[0]
+            res = page.tags.get("XResolution")
+            unit = page.tags.get("ResolutionUnit")
+    except tifffile.TiffFileError as e:
+        raise FaceTissueError(f"{path}: not a readable TIFF file ({e})") from e
+    except (OSError, ValueError, EOFError) as e:
+        raise FaceTissueError(f"{path}: corrupt or truncated TIFF data ({e})") from e
+    notes = ["TIFF has no patient orientation: pages are taken as axial slices, "
+             "inferior to superior, rows anterior to posterior"]
+    pixel = None
+    if res is not None and ij.get("unit") in ("mm", "micron", "um"):
+        num, den = res.value
+        if num:
+            pixel = den / num * (0.001 if ij.get("unit") != "mm" else 1.0)
+    elif res is not None and unit is not None and unit.value == 3:  # centimetre
+        num, den = res.value
+        if num:
+            pixel = den / num * 10.0
+    z = float(ij.get("spacing", 0) or 0) or None
+    if pixel is None or z is None:
+        notes.append("no voxel size in the file: assuming 1 mm where it is missing")
+    pixel = pixel or 1.0
+    z = z or 1.0
+    # array axes (page, row, column) step along world (Z, Y, X)
+    directions = np.array([[0, 0, pixel], [0, pixel, 0], [z, 0, 0]], dtype=float)
+    vol = Volume(store_hu(data), _lps_affine(directions, np.zeros(3)), path,
+                 os.path.basename(path), notes)
+    _unsigned_to_hu(vol)
+    return vol
+
+
+def volume_kind(path: str) -> str:
+    p = pathlib.Path(path)
+    name = p.name.lower()
+    if p.is_dir():
+        return "dicom"
+    if name.endswith(NIFTI_SUFFIXES):
+        return "nifti"
+    if name.endswith(NRRD_SUFFIXES):
+        return "nrrd"
+    if name.endswith(TIFF_SUFFIXES):
+        return "tiff"
+    return "dicom"
+
+
+def load_volume(path: str, memory_limit: int | None = None) -> Step[Volume]:
+    """Read any supported CT file or DICOM folder (generator: yields Progress)."""
+    if not path:
+        raise FaceTissueError("no CT path given: choose a DICOM folder or a .nrrd, .nii or .tif file")
+    path = os.path.abspath(os.path.expanduser(path))
+    if not os.path.exists(path):
+        raise FaceTissueError(f"{path}: no such file or folder")
+    kind = volume_kind(path)
+    if kind == "dicom":
+        from .dicom import read_dicom_series
+
+        vol = yield from read_dicom_series(path, memory_limit)
+    else:
+        yield Progress(0.0, f"reading {os.path.basename(path)}")
+        reader = {"nrrd": read_nrrd, "nifti": read_nifti, "tiff": read_tiff}[kind]
+        vol = reader(path, memory_limit)
+    if vol.hu.ndim != 3 or min(vol.hu.shape) < 2:
+        raise FaceTissueError(f"{path}: a volume needs at least 2 samples on each axis, "
+                              f"found {vol.hu.shape}")
+    if abs(np.linalg.det(vol.index_to_world[:3, :3])) < 1e-15:
+        raise FaceTissueError(f"{path}: the voxel axes are degenerate (zero volume)")
+    yield Progress(1.0, vol.summary())
+    return vol

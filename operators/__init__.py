@@ -1,0 +1,20 @@
+"""Operators: read the context, call the core, write Blender data."""
+
+import bpy
+
+from . import import_ct, properties
+
+_modules = (properties, import_ct)
+classes = tuple(c for m in _modules for c in m.classes)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    properties.register()
+
+
+def unregister():
+    properties.unregister()
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

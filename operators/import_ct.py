@@ -1,0 +1,132 @@
+"""File > Import > CT Volume: bone and skin meshes from a CT scan."""
+
+import os
+
+import bpy
+from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
+from bpy_extras.io_utils import ImportHelper
+
+from ..facetissue_addon.ct_import import import_ct
+from .jobs import JobOperator
+from .mesh_data import mesh_from_arrays
+
+CT_FILTER = "*.dcm;*.ima;*.nrrd;*.nhdr;*.nii;*.nii.gz;*.tif;*.tiff"
+
+# Viewport/Workbench colours: ivory bone, translucent skin over it.
+BONE_COLOUR = (0.90, 0.86, 0.76, 1.0)
+SKIN_COLOUR = (0.85, 0.62, 0.52, 0.35)
+
+
+def _material(name: str, colour) -> bpy.types.Material:
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.diffuse_color = colour
+    mat.roughness = 0.6
+    if colour[3] < 1.0 and hasattr(mat, "surface_render_method"):  # EEVEE (4.2+)
+        mat.surface_render_method = 'BLENDED'
+    return mat
+
+
+def add_surface_object(surface, name: str, collection, colour, source: str):
+    me = mesh_from_arrays(name, surface.vertices, surface.faces)
+    me.materials.append(_material(f"FT {name}", colour))
+    obj = bpy.data.objects.new(name, me)
+    obj.color = colour
+    obj["ft_source"] = source
+    obj["ft_threshold_hu"] = surface.threshold
+    obj["ft_marching_cubes_triangles"] = surface.stats["marching_cubes_triangles"]
+    collection.objects.link(obj)
+    return obj
+
+
+def add_ct_import(context, result, source: str):
+    """Write one import into the scene: a new collection with the two meshes."""
+    scene = context.scene
+    coll = bpy.data.collections.new(f"CT {result.volume.description}".strip())
+    scene.collection.children.link(coll)
+    coll["ft_source"] = source
+    coll["ft_index_to_world"] = [float(x) for x in result.volume.index_to_world.ravel()]
+    coll["ft_shape"] = [int(n) for n in result.volume.shape]
+    bone = add_surface_object(result.bone, "CT Bone", coll, BONE_COLOUR, source)
+    skin = add_surface_object(result.skin, "CT Skin", coll, SKIN_COLOUR, source)
+    settings = scene.facetissue
+    settings.ct_bone = bone
+    settings.ct_skin = skin
+    settings.ct_report = result.summary()
+    view_layer = context.view_layer
+    for obj in view_layer.objects:
+        obj.select_set(False)
+    bone.select_set(True)
+    skin.select_set(True)
+    view_layer.objects.active = skin
+    return bone, skin
+
+
+class FACETISSUE_OT_import_ct(JobOperator, bpy.types.Operator, ImportHelper):
+    """Import a CT scan as bone and skin meshes (marching cubes, cleanup, decimation)"""
+
+    bl_idname = "facetissue.import_ct"
+    bl_label = "Import CT Volume"
+    bl_options = {'REGISTER', 'UNDO'}
+    job_title = "CT import"
+
+    filepath: StringProperty(
+        name="File Path", subtype='FILE_PATH',
+        description="DICOM folder or any file of the series, .nrrd/.nhdr, .nii/.nii.gz or .tif")
+    directory: StringProperty(subtype='DIR_PATH', options={'HIDDEN', 'SKIP_SAVE'})
+    filter_glob: StringProperty(default=CT_FILTER, options={'HIDDEN'})
+    filter_folder: BoolProperty(default=True, options={'HIDDEN'})
+    bone_threshold: FloatProperty(
+        name="Bone Threshold", default=300.0, soft_min=-1000.0, soft_max=3000.0,
+        description="Hounsfield units of the bone surface")
+    skin_threshold: FloatProperty(
+        name="Skin Threshold", default=-300.0, soft_min=-1000.0, soft_max=3000.0,
+        description="Hounsfield units of the skin (outer body) surface")
+    target_faces: IntProperty(
+        name="Target Faces", default=50000, min=0, soft_max=500000,
+        description="Triangles per surface after decimation (0 = no decimation)")
+    use_modal: BoolProperty(options={'HIDDEN', 'SKIP_SAVE'})
+
+    def _path(self) -> str:
+        path = bpy.path.abspath(self.filepath) if self.filepath else ""
+        # Confirming the browser inside a folder with no file picked means "this folder".
+        if (not path or os.path.basename(path) == "") and self.directory:
+            path = bpy.path.abspath(self.directory)
+        return path.rstrip("/\\") if len(path) > 1 else path
+
+    def make_step(self, context):
+        return import_ct(self._path(), self.bone_threshold, self.skin_threshold,
+                         self.target_faces)
+
+    def finish(self, context, result):
+        add_ct_import(context, result, self._path())
+        context.scene.facetissue.ct_path = self._path()
+        notes = "; ".join(result.notes)
+        for note in result.notes:
+            print(f"Face Tissue: {note}")
+        return result.summary() + (f" ({notes})" if notes else "")
+
+    def invoke(self, context, event):
+        self.use_modal = True
+        if self.filepath:
+            return self.execute(context)
+        return ImportHelper.invoke(self, context, event)
+
+    def execute(self, context):
+        if not self._path():
+            self.report({'ERROR'}, "no CT path given: choose a DICOM folder or a .nrrd, .nii "
+                        "or .tif file")
+            return {'CANCELLED'}
+        if self.use_modal and self.can_run_modal(context):
+            return self.start_modal(context)
+        return self.run_now(context)
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        col = layout.column(heading="Thresholds (HU)")
+        col.prop(self, "bone_threshold", text="Bone")
+        col.prop(self, "skin_threshold", text="Skin")
+        layout.prop(self, "target_faces")
+
+
+classes = (FACETISSUE_OT_import_ct,)

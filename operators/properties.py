@@ -1,0 +1,45 @@
+"""Scene settings (``scene.facetissue``): the pipeline's objects and the artist's choices."""
+
+import bpy
+from bpy.props import FloatProperty, IntProperty, PointerProperty, StringProperty
+
+
+def _is_mesh(_self, obj):
+    return obj.type == 'MESH'
+
+
+class FaceTissueSettings(bpy.types.PropertyGroup):
+    # Step 1: CT
+    ct_path: StringProperty(
+        name="CT Scan", subtype='FILE_PATH',
+        description="DICOM folder (or any file of the series), .nrrd/.nhdr, .nii/.nii.gz or "
+                    "multi-page .tif")
+    bone_threshold: FloatProperty(
+        name="Bone", default=300.0, soft_min=-1000.0, soft_max=3000.0,
+        description="Hounsfield units at which the bone surface is extracted")
+    skin_threshold: FloatProperty(
+        name="Skin", default=-300.0, soft_min=-1000.0, soft_max=3000.0,
+        description="Hounsfield units at which the skin (outer body) surface is extracted")
+    target_faces: IntProperty(
+        name="Target Faces", default=50000, min=0, soft_max=500000,
+        description="Triangles per surface after decimation (0 keeps every marching-cubes "
+                    "triangle)")
+    ct_bone: PointerProperty(
+        name="CT Bone", type=bpy.types.Object, poll=_is_mesh,
+        description="Bone surface extracted from the CT scan")
+    ct_skin: PointerProperty(
+        name="CT Skin", type=bpy.types.Object, poll=_is_mesh,
+        description="Skin (outer body) surface extracted from the CT scan")
+    ct_report: StringProperty(
+        name="Last Import", description="Summary of the last CT import")
+
+
+classes = (FaceTissueSettings,)
+
+
+def register():
+    bpy.types.Scene.facetissue = PointerProperty(type=FaceTissueSettings)
+
+
+def unregister():
+    del bpy.types.Scene.facetissue

@@ -1,0 +1,100 @@
+"""Test set-up, for the bpy module (``make test``) and inside a real Blender (``make test-blender``).
+
+Under the bpy module the extension is registered straight from this source
+tree (linked into a temporary folder under the name ``facetissue``). Inside a
+real Blender, ``tests/blender_session.py`` has installed the built zip and
+enabled it; the tests then drive that installed copy, whose only source of
+scikit-image and the readers is the wheels it bundles.
+"""
+
+import importlib
+import os
+import pathlib
+import sys
+import tempfile
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SHARED_DATA = (ROOT.parent / "shared" / "data").resolve()
+SIEMENS_DICOM = SHARED_DATA / "ct-phantom-siemens-dicom" / "dicom"
+IN_REAL_BLENDER = os.environ.get("FACETISSUE_INSTALLED_MODULE", "") != ""
+
+
+def _extension_module():
+    if IN_REAL_BLENDER:
+        return importlib.import_module(os.environ["FACETISSUE_INSTALLED_MODULE"])
+    link_dir = pathlib.Path(tempfile.mkdtemp(prefix="facetissue-src-"))
+    (link_dir / "facetissue").symlink_to(ROOT, target_is_directory=True)
+    sys.path.insert(0, str(link_dir))
+    return importlib.import_module("facetissue")
+
+
+ft = _extension_module()
+
+
+class _Core:
+    """``core.volume``, ``core.phantom``, ...: the core's modules, imported on first use."""
+
+    def __getattr__(self, name):
+        return importlib.import_module(f"{ft.__name__}.facetissue_addon.{name}")
+
+
+core = _Core()
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "bpy: needs Blender (the bpy module or a real Blender)")
+    config.addinivalue_line("markers", "slow: large real data")
+
+
+@pytest.fixture(scope="session")
+def registered():
+    import bpy
+
+    if not IN_REAL_BLENDER:
+        ft.register()
+    yield bpy
+    if not IN_REAL_BLENDER:
+        ft.unregister()
+
+
+@pytest.fixture
+def bpy_scene(registered):
+    """An empty scene before and after each Blender test."""
+    bpy = registered
+    bpy.ops.wm.read_homefile(use_empty=True)
+    yield bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+
+
+@pytest.fixture(scope="session")
+def phantom():
+    return core.phantom.HeadPhantom()
+
+
+@pytest.fixture(scope="session")
+def phantom_volume(phantom):
+    return core.progress.run(phantom.volume())
+
+
+@pytest.fixture(scope="session")
+def phantom_dicom(phantom_volume, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("phantom-dicom")
+    core.progress.run(core.phantom.write_dicom_series(phantom_volume, str(folder)))
+    return folder
+
+
+@pytest.fixture(scope="session")
+def phantom_import(phantom_volume):
+    return core.progress.run(core.ct_import.import_ct("", volume=phantom_volume))
+
+
+def scene_snapshot(bpy):
+    """What an import could add or change, to prove a failed one changed nothing."""
+    s = bpy.context.scene
+    return (
+        len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.collections),
+        len(bpy.data.materials), len(s.collection.children),
+        s.facetissue.ct_bone, s.facetissue.ct_skin, s.facetissue.ct_report,
+    )

@@ -1,0 +1,80 @@
+"""Install the built zip into a throwaway profile, use it, disable and uninstall it.
+
+Run in a fresh process by tests/test_install.py, with HOME in a temporary folder:
+    python tests/install_check.py ZIP NRRD              (the bpy module)
+    blender -b --factory-startup --python tests/install_check.py -- ZIP NRRD
+Under the bpy module the development environment also has scikit-image and the
+readers; an import hook hides them, so only the extension's bundled wheels can
+provide them. Prints INSTALL-CHECK OK at the end; any failure raises.
+"""
+
+import importlib.abc
+import importlib.machinery
+import os
+import sys
+
+BUNDLED = {"skimage", "scipy", "fast_simplification", "pydicom", "nrrd", "nibabel", "tifffile",
+           "PIL", "imageio", "networkx", "lazy_loader"}
+
+
+class OnlyFrom(importlib.abc.MetaPathFinder):
+    """Top-level bundled packages may only come from the extensions' own site-packages."""
+
+    def __init__(self):
+        self.root = None  # set once bpy tells where extension wheels go
+
+    def find_spec(self, name, path=None, target=None):
+        if path is not None or name not in BUNDLED:
+            return None
+        allowed = [p for p in sys.path if self.root and p.startswith(self.root)]
+        spec = importlib.machinery.PathFinder.find_spec(name, allowed)
+        if spec is None:
+            raise ModuleNotFoundError(f"{name} is not in the extension's bundled wheels", name=name)
+        return spec
+
+
+def main(zip_path, nrrd_path):
+    blocker = OnlyFrom()
+    sys.meta_path.insert(0, blocker)
+    for name in list(sys.modules):
+        assert name.split(".")[0] not in BUNDLED, f"{name} was imported before the check"
+    import bpy
+
+    blocker.root = bpy.utils.user_resource('EXTENSIONS', path=".local")
+    home = os.environ["HOME"]
+    assert blocker.root.startswith(home), (blocker.root, home)
+    module = "bl_ext.user_default.facetissue"
+    bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
+                                             enable_on_install=True)
+    assert module in bpy.context.preferences.addons, "not enabled after install"
+    import fast_simplification
+    import nibabel
+    import nrrd
+    import pydicom
+    import skimage
+    import tifffile
+
+    for m in (skimage, fast_simplification, pydicom, nrrd, nibabel, tifffile):
+        assert m.__file__.startswith(blocker.root), f"{m.__name__} came from {m.__file__}"
+        print(f"bundled: {m.__name__} {getattr(m, '__version__', '')} from the extension")
+    assert bpy.ops.facetissue.import_ct(filepath=nrrd_path, target_faces=3000) == {'FINISHED'}
+    s = bpy.context.scene.facetissue
+    assert s.ct_bone is not None and len(s.ct_bone.data.polygons) > 1000
+    assert s.ct_skin is not None and len(s.ct_skin.data.polygons) > 1000
+    print("import:", s.ct_report)
+    bpy.ops.preferences.addon_disable(module=module)
+    assert module not in bpy.context.preferences.addons
+    assert not hasattr(bpy.types.Scene, "facetissue"), "scene settings left after disable"
+    assert "FACETISSUE_OT_import_ct" not in dir(bpy.types), "operator left after disable"
+    repo_dir = bpy.utils.user_resource('EXTENSIONS', path="user_default")
+    assert os.path.isdir(os.path.join(repo_dir, "facetissue"))
+    repos = bpy.context.preferences.extensions.repos
+    index = next(i for i, r in enumerate(repos) if r.module == "user_default")
+    bpy.ops.extensions.package_uninstall(repo_index=index, pkg_id="facetissue")
+    assert not os.path.exists(os.path.join(repo_dir, "facetissue")), "files left after uninstall"
+    print("INSTALL-CHECK OK")
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    main(*argv)
