@@ -4,6 +4,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import zipfile
 
 import pytest
 
@@ -23,8 +24,8 @@ def _zip() -> pathlib.Path:
 @pytest.mark.skipif(sys.platform != "linux", reason="the test builds and installs the linux zip")
 def test_zip_installs_enables_imports_and_uninstalls(tmp_path):
     zip_path = _zip()
-    names = subprocess.run(["unzip", "-Z1", str(zip_path)], capture_output=True, text=True,
-                           check=True).stdout.split()
+    with zipfile.ZipFile(zip_path) as z:
+        names = z.namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
     assert not [n for n in names if n.startswith(("tests/", "bench/", "demo/", "dist/", "tools/"))]
     assert any("cp311" in n for n in names) and any("cp313" in n for n in names)

@@ -64,7 +64,10 @@ def stage(platforms: list[str], where: pathlib.Path) -> pathlib.Path:
             if wheels._platform_of(w) in (*platforms, "any")]
     (src / "wheels").mkdir()
     for w in keep:
-        os.link(ROOT / w, src / w) if _same_fs(ROOT, src) else shutil.copy2(ROOT / w, src / w)
+        try:
+            os.link(ROOT / w, src / w)
+        except OSError:  # another file system (a bind mount, a tmpfs)
+            shutil.copy2(ROOT / w, src / w)
     text = (src / "blender_manifest.toml").read_text()
     text = re.sub(r"^platforms = \[.*?\]", "platforms = [" +
                   ", ".join(f'"{p}"' for p in platforms) + "]", text, flags=re.M)
@@ -72,10 +75,6 @@ def stage(platforms: list[str], where: pathlib.Path) -> pathlib.Path:
     text = re.sub(r"^wheels = \[.*?^\]", "wheels = [\n" + body + "]", text, flags=re.S | re.M)
     (src / "blender_manifest.toml").write_text(text)
     return src
-
-
-def _same_fs(a: pathlib.Path, b: pathlib.Path) -> bool:
-    return os.stat(a).st_dev == os.stat(b).st_dev
 
 
 def main() -> None:

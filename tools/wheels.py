@@ -43,8 +43,17 @@ def bundled_requirements() -> list[str]:
     return [r for r in reqs if r]
 
 
-def download(platforms: list[str]) -> None:
+def _missing(platforms: list[str]) -> list[str]:
+    return [w for w in manifest_wheels() if w.startswith("./wheels/")
+            and _platform_of(w) in (*platforms, "any") and not (ROOT / w).exists()]
+
+
+def download(platforms: list[str], force: bool = False) -> None:
+    """Fetch what the manifest lists for these platforms; nothing when all is there."""
     WHEEL_DIR.mkdir(exist_ok=True)
+    if not force and manifest_wheels() and not _missing(platforms):
+        print(f"wheels: all present for {', '.join(platforms)}")
+        return
     reqs = bundled_requirements()
     for platform in platforms:
         for py in PYTHONS:
@@ -57,9 +66,7 @@ def download(platforms: list[str]) -> None:
             wanted = [r for r in reqs if not (py >= "3.12" and r.startswith("importlib-resources"))]
             print(f"wheels: {platform} cp{py.replace('.', '')}: {len(wanted)} packages", flush=True)
             subprocess.run(cmd + wanted, check=True)
-    missing = [w for w in manifest_wheels() if w.startswith("./wheels/")
-               and _platform_of(w) in (*platforms, "any")
-               and not (ROOT / w).exists()]
+    missing = _missing(platforms)
     if missing:
         sys.exit("wheels: listed in blender_manifest.toml but not downloaded "
                  "(run `make wheels-lock`?):\n  " + "\n  ".join(missing))
@@ -83,7 +90,7 @@ def manifest_wheels() -> list[str]:
 
 
 def lock() -> None:
-    download(list(PLATFORM_TAGS))
+    download(list(PLATFORM_TAGS), force=True)
     names = {r.split("==")[0].lower().replace("-", "_") for r in bundled_requirements()}
     wheels = sorted(p.name for p in WHEEL_DIR.glob("*.whl")
                     if p.name.split("-")[0].lower() in names)
