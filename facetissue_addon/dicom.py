@@ -156,7 +156,7 @@ def scan_series(path: str) -> Step[tuple[list[_Slice], list[str]]]:
     return series, notes
 
 
-def _geometry(series: list[_Slice], notes: list[str]) -> tuple[list[_Slice], np.ndarray, np.ndarray]:
+def _geometry(series: list[_Slice], notes: list[str]):
     """Keep one consistent stack; return it sorted, its slice positions along the normal, affine."""
     first = series[0]
     where = os.path.dirname(first.path)

@@ -6,8 +6,9 @@ returns its result. ``yield from`` composes steps; ``run`` drives one to the end
 core does touches Blender data, so a cancel leaves the scene as it was.
 """
 
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
-from typing import Callable, Generator, TypeVar
+from typing import TypeVar
 
 T = TypeVar("T")
 

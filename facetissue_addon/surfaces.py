@@ -16,7 +16,9 @@ from .errors import FaceTissueError
 from .progress import Progress, Step
 from .volume import MM, Volume
 
-SLAB_SLICES = 32
+SLAB_SLICES = 16
+CHUNK_FACES = 150_000
+INTERMEDIATE_FACTOR = 4
 
 
 @dataclass
@@ -39,22 +41,33 @@ def _axial_first(vol: Volume) -> tuple[np.ndarray, np.ndarray]:
     return np.transpose(vol.hu, order), affine
 
 
-def _bounding_box(hu: np.ndarray, threshold: float) -> tuple[slice, slice, slice] | None:
+def _bounding_box(hu: np.ndarray, threshold: float):
+    """The box of voxels above the threshold (one voxel of margin), and the number of
+    voxel edges the iso-surface crosses: one marching-cubes vertex each, about half a
+    triangle per vertex."""
     any0 = np.zeros(hu.shape[0], bool)
     any1 = np.zeros(hu.shape[1], bool)
     any2 = np.zeros(hu.shape[2], bool)
+    crossings = 0
+    prev = None
     for s in range(0, hu.shape[0], SLAB_SLICES):
         m = hu[s:s + SLAB_SLICES] > threshold
         any0[s:s + SLAB_SLICES] = m.any(axis=(1, 2))
         any1 |= m.any(axis=(0, 2))
         any2 |= m.any(axis=(0, 1))
+        crossings += int(np.count_nonzero(m[:, 1:] != m[:, :-1]))
+        crossings += int(np.count_nonzero(m[:, :, 1:] != m[:, :, :-1]))
+        crossings += int(np.count_nonzero(m[1:] != m[:-1]))
+        if prev is not None:
+            crossings += int(np.count_nonzero(prev != m[0]))
+        prev = m[-1]
     if not any0.any():
-        return None
+        return None, 0
     box = []
     for a, n in zip((any0, any1, any2), hu.shape):
         idx = np.flatnonzero(a)
         box.append(slice(max(idx[0] - 1, 0), min(idx[-1] + 2, n)))
-    return tuple(box)
+    return tuple(box), 2 * crossings
 
 
 _INPLANE = np.zeros((3, 3, 3), bool)
@@ -83,14 +96,78 @@ def _fill_enclosed_air(field_: np.ndarray, threshold: float) -> int:
     return int(holes.sum())
 
 
+class _Chunks:
+    """Marching-cubes output gathered slab by slab and pre-decimated in chunks.
+
+    A chunk of about CHUNK_FACES triangles is decimated to its share with its
+    open borders kept exactly, so the next chunk still welds onto it; the
+    decimator then never holds the whole full-resolution surface, which is
+    what bounds the import's memory.
+    """
+
+    def __init__(self, affine: np.ndarray, target_faces: int, estimated_faces: int,
+                 centre_mm: np.ndarray):
+        self.a = affine[:3, :3] / MM
+        self.t = affine[:3, 3] / MM - centre_mm
+        # scikit-image winds faces with normals toward lower values, and bone and body are
+        # higher; a left-handed voxel frame mirrors the winding once more.
+        self.flip = np.linalg.det(self.a) > 0
+        self.target_faces = target_faces
+        # Chunks keep their share of INTERMEDIATE_FACTOR x the target; the final pass
+        # takes the whole, so the decimator's memory follows the chunk, not the scan.
+        self.keep = min(INTERMEDIATE_FACTOR * target_faces / max(estimated_faces, 1), 1.0)
+        self.pending: list[tuple[np.ndarray, np.ndarray, int]] = []
+        self.done: list[tuple[np.ndarray, np.ndarray]] = []
+        self.raw_faces = 0
+
+    def add(self, verts: np.ndarray, faces: np.ndarray, first_slice: int):
+        self.pending.append((verts, faces, first_slice))
+        self.raw_faces += len(faces)
+        if sum(len(f) for _, f, _ in self.pending) >= CHUNK_FACES:
+            self.flush()
+
+    def flush(self):
+        if not self.pending:
+            return
+        offsets = np.cumsum([0] + [len(v) for v, _, _ in self.pending[:-1]])
+        v = np.concatenate([v for v, _, _ in self.pending])
+        f = np.concatenate([f + np.int32(o) for (_, f, _), o in zip(self.pending, offsets)])
+        seams = np.array([k for _, _, k in self.pending[1:]], np.float32)
+        self.pending = []
+        if len(seams):
+            v, f = _weld_planes(v, f, seams)
+        v_mm = v.astype(np.float64) @ self.a.T + self.t
+        del v
+        if self.flip:
+            f = f[:, [0, 2, 1]]
+        if self.target_faces and self.keep < 0.8:
+            import fast_simplification
+
+            v_mm, f = fast_simplification.simplify(v_mm, f, target_reduction=1 - self.keep,
+                                                   agg=8, preserve_border=True)
+        self.done.append((v_mm, np.ascontiguousarray(f, dtype=np.int32)))
+
+    def merged(self) -> tuple[np.ndarray, np.ndarray]:
+        self.flush()
+        if not self.done:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.int32)
+        offsets = np.cumsum([0] + [len(v) for v, _ in self.done[:-1]])
+        v = np.concatenate([v for v, _ in self.done])
+        f = np.concatenate([f + np.int32(o) for (_, f), o in zip(self.done, offsets)])
+        self.done = []
+        if len(offsets) > 1:
+            # Chunk borders were kept bit for bit, so the shared vertices are exact duplicates.
+            v, inverse = np.unique(v, axis=0, return_inverse=True)
+            f = inverse.ravel().astype(np.int32)[f]
+        return v, f
+
+
 def _marching_cubes_slabs(hu: np.ndarray, box, threshold: float, outer_only: bool,
-                          start: float, stop: float) -> Step[tuple[np.ndarray, np.ndarray, int]]:
+                          chunks: _Chunks, start: float, stop: float) -> Step[int]:
     from skimage.measure import marching_cubes
 
     k0, k1 = box[0].start, box[0].stop - 1  # inclusive range of slices
     offsets = np.array([0, box[1].start, box[2].start], np.float32)
-    verts, faces, seams = [], [], []
-    n_verts = 0
     filled = 0
     starts = list(range(k0, k1, SLAB_SLICES))
     for i, s in enumerate(starts):
@@ -101,22 +178,14 @@ def _marching_cubes_slabs(hu: np.ndarray, box, threshold: float, outer_only: boo
         if outer_only:
             filled += _fill_enclosed_air(field_, threshold)
         if not (field_.min() < threshold < field_.max()):
+            chunks.flush()  # nothing here: what came before cannot weld to what comes after
             continue
         v, f, _n, _val = marching_cubes(field_, level=threshold, allow_degenerate=False)
+        del field_
         v += offsets
         v[:, 0] += s
-        verts.append(v)
-        faces.append(f.astype(np.int32) + np.int32(n_verts))
-        n_verts += len(v)
-        if s > k0:
-            seams.append(s)
-    if not verts:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), filled
-    v = np.concatenate(verts)
-    f = np.concatenate(faces)
-    if seams:
-        v, f = _weld_planes(v, f, np.array(seams, np.float32))
-    return v, f, filled
+        chunks.add(v, f.astype(np.int32), s)
+    return filled
 
 
 def _weld_planes(v: np.ndarray, f: np.ndarray, planes: np.ndarray):
@@ -153,13 +222,17 @@ def signed_volumes(verts: np.ndarray, faces: np.ndarray, face_labels: np.ndarray
     Taken about each component's own centre, so an open sheet (a couch cut by
     the field of view) encloses about nothing, whatever its distance from the origin.
     """
-    tri = verts[faces].astype(np.float64)  # (F, 3, 3)
     counts = np.maximum(np.bincount(face_labels, minlength=n), 1)
-    centre = np.stack([np.bincount(face_labels, tri[:, :, i].mean(axis=1), minlength=n)
-                       for i in range(3)], axis=1) / counts[:, None]
-    tri -= centre[face_labels][:, None, :]
-    vol6 = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
-    return np.bincount(face_labels, vol6, minlength=n) / 6.0
+    centre = np.zeros((n, 3))
+    for i in range(3):
+        centre[:, i] = np.bincount(face_labels, verts[faces[:, 0], i], minlength=n) / counts
+    vol6 = np.zeros(n)
+    for s in range(0, len(faces), 1 << 18):  # in blocks: (F, 3, 3) float64 at once is large
+        f, lab = faces[s:s + (1 << 18)], face_labels[s:s + (1 << 18)]
+        c = centre[lab]
+        p0, p1, p2 = (verts[f[:, i]].astype(np.float64) - c for i in range(3))
+        vol6 += np.bincount(lab, np.einsum("ij,ij->i", p0, np.cross(p1, p2)), minlength=n)
+    return vol6 / 6.0
 
 
 def _remove_small_pieces(verts_mm, faces, outer_only: bool, min_fraction: float):
@@ -205,31 +278,32 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
     t0 = time.perf_counter()
     hu, affine = _axial_first(vol)
     yield Progress(0.0, f"{name}: finding the {threshold:g} HU region")
-    box = _bounding_box(hu, threshold)
+    box, estimated_faces = _bounding_box(hu, threshold)
     lo, hi = float(vol.hu.min()), float(vol.hu.max())
     if box is None or lo >= threshold:
         raise FaceTissueError(
             f"{vol.source}: no {name} surface at {threshold:g} HU: the scan's values are "
             f"{lo:.0f} to {hi:.0f} HU, so nothing is {'above' if box is None else 'below'} "
             "the threshold. Choose a threshold inside that range.")
-    v, f, filled = yield from _marching_cubes_slabs(hu, box, threshold, outer_only, 0.02, 0.45)
+    mid = np.array([(b.start + b.stop) / 2 for b in box])
+    centre_mm = (affine[:3, :3] @ mid + affine[:3, 3]) / MM  # keeps decimation coordinates small
+    chunks = _Chunks(affine, target_faces, estimated_faces, centre_mm)
+    filled = yield from _marching_cubes_slabs(hu, box, threshold, outer_only, chunks, 0.02, 0.45)
+    v_mm, f = chunks.merged()
+    raw_faces = chunks.raw_faces
     t_mc = time.perf_counter()
     if len(f) < 4:
         raise FaceTissueError(f"{vol.source}: no {name} surface at {threshold:g} HU")
     yield Progress(0.45, f"{name}: removing small pieces from {len(f):,} triangles")
-    a = affine[:3, :3] / MM
-    v_mm = (v @ a.T.astype(np.float32)) + (affine[:3, 3] / MM).astype(np.float32)
-    del v
-    if np.linalg.det(a) < 0:  # a left-handed voxel frame mirrors the winding
-        f = f[:, [0, 2, 1]]
-    # scikit-image winds faces with normals toward lower values; bone and body are higher.
-    f = f[:, [0, 2, 1]]
-    raw_faces = len(f)
     v_mm, f, removed, removed_faces = _remove_small_pieces(v_mm, f, outer_only, min_piece_fraction)
     t_clean = time.perf_counter()
     yield Progress(0.5, f"{name}: decimating {len(f):,} to {target_faces:,} triangles"
                    if target_faces and len(f) > target_faces else f"{name}: {len(f):,} triangles")
     v_mm, f = decimate(v_mm, f, target_faces)
+    # Collapsing a thin bridge can cut a sliver loose: clean once more.
+    v_mm, f, removed2, removed_faces2 = _remove_small_pieces(v_mm, f, outer_only,
+                                                             min_piece_fraction)
+    removed, removed_faces = removed + removed2, removed_faces + removed_faces2
     t_dec = time.perf_counter()
     stats = {
         "marching_cubes_triangles": raw_faces,
@@ -243,5 +317,5 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
         "seconds_decimation": t_dec - t_clean,
     }
     yield Progress(1.0, f"{name}: {len(f):,} triangles")
-    return Surface(name, (np.asarray(v_mm, np.float64) * MM).astype(np.float32),
+    return Surface(name, ((np.asarray(v_mm, np.float64) + centre_mm) * MM).astype(np.float32),
                    np.ascontiguousarray(f, dtype=np.int32), float(threshold), stats)

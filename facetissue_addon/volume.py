@@ -88,7 +88,8 @@ def check_fits_in_memory(shape, itemsize: int, source: str, limit: int | None = 
         dims = "x".join(str(int(n)) for n in shape[::-1])
         raise FaceTissueError(
             f"{source}: the volume is too big for memory: {dims} voxels need "
-            f"{need / 2**30:.2f} GiB ({need * WORKING_SET_FACTOR / 2**30:.2f} GiB while processing) "
+            f"{need / 2**30:.2f} GiB ({need * WORKING_SET_FACTOR / 2**30:.2f} GiB while "
+            "processing) "
             f"and only {limit / 2**30:.2f} GiB are available. Crop or downsample the scan first.")
 
 
@@ -274,7 +275,8 @@ def volume_kind(path: str) -> str:
 def load_volume(path: str, memory_limit: int | None = None) -> Step[Volume]:
     """Read any supported CT file or DICOM folder (generator: yields Progress)."""
     if not path:
-        raise FaceTissueError("no CT path given: choose a DICOM folder or a .nrrd, .nii or .tif file")
+        raise FaceTissueError(
+            "no CT path given: choose a DICOM folder or a .nrrd, .nii or .tif file")
     path = os.path.abspath(os.path.expanduser(path))
     if not os.path.exists(path):
         raise FaceTissueError(f"{path}: no such file or folder")

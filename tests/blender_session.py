@@ -14,7 +14,8 @@ import bpy
 zip_path, *pytest_args = sys.argv[sys.argv.index("--") + 1:]
 zip_path = os.path.abspath(zip_path)
 if not os.environ.get("HOME", "").startswith(("/tmp", "/var/tmp")):
-    sys.exit("blender_session.py: run with HOME in a temporary folder, so no real profile is touched")
+    sys.exit("blender_session.py: run with HOME in a temporary folder, "
+             "so no real profile is touched")
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
                                          enable_on_install=True)
 module = "bl_ext.user_default.facetissue"

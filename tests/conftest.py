@@ -1,4 +1,4 @@
-"""Test set-up, for the bpy module (``make test``) and inside a real Blender (``make test-blender``).
+"""Test set-up for the bpy module (``make test``) and a real Blender (``make test-blender``).
 
 Under the bpy module the extension is registered straight from this source
 tree (linked into a temporary folder under the name ``facetissue``). Inside a

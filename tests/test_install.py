@@ -7,7 +7,6 @@ import sys
 import zipfile
 
 import pytest
-
 from conftest import IN_REAL_BLENDER, ROOT
 
 HERE = pathlib.Path(__file__).resolve().parent

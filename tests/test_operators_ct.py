@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from conftest import core, scene_snapshot
 
 pytestmark = pytest.mark.bpy
@@ -47,9 +46,10 @@ def test_undo_removes_import_in_one_step(bpy_scene, phantom_dicom):
     bpy = bpy_scene
     bpy.ops.ed.undo_push(message="before import")
     if not bpy.ops.ed.undo.poll():
-        pytest.skip("undo needs a Blender window: runs in `make test-gui` (real Blender under Xvfb)")
+        pytest.skip("undo needs a Blender window: see tests/gui_session.py (real Blender GUI)")
     before = scene_snapshot(bpy)
-    assert bpy.ops.facetissue.import_ct(filepath=str(phantom_dicom), target_faces=5000) == {'FINISHED'}
+    res = bpy.ops.facetissue.import_ct(filepath=str(phantom_dicom), target_faces=5000)
+    assert res == {'FINISHED'}
     assert len(bpy.data.objects) == before[0] + 2
     bpy.ops.ed.undo()
     assert scene_snapshot(bpy)[:5] == before[:5]

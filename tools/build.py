@@ -1,6 +1,6 @@
 """Build the installable extension zips with Blender's own extension CLI.
 
-    python tools/build.py                          every platform, dist/facetissue-<v>-<platform>.zip
+    python tools/build.py                          every platform: dist/facetissue-<v>-<os_arch>.zip
     python tools/build.py --platform linux-x64     one platform (as the install test does)
     python tools/build.py --cli "blender --command extension" ...   use a Blender binary's CLI
 

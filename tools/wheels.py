@@ -1,7 +1,7 @@
 """Download the wheels the extension bundles, and keep the manifest's list in step.
 
     python tools/wheels.py download [--platform linux-x64 ...]   fetch into ./wheels
-    python tools/wheels.py lock                                   rewrite blender_manifest.toml's list
+    python tools/wheels.py lock                                   rewrite the manifest's list
 
 The bundled libraries are the section of requirements.txt between the
 "bundled runtime dependencies" and "development only" markers. Every one is
