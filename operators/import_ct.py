@@ -14,7 +14,7 @@ CT_FILTER = "*.dcm;*.ima;*.nrrd;*.nhdr;*.nii;*.nii.gz;*.tif;*.tiff"
 
 # Viewport/Workbench colours: ivory bone, translucent skin over it.
 BONE_COLOUR = (0.90, 0.86, 0.76, 1.0)
-SKIN_COLOUR = (0.85, 0.62, 0.52, 0.35)
+SKIN_COLOUR = (0.80, 0.55, 0.45, 0.45)
 
 
 def _material(name: str, colour) -> bpy.types.Material:

@@ -1,0 +1,149 @@
+"""The main job at this stage: a CT scan in, bone and skin meshes in a .blend, pictures out.
+
+    make demo                 the synthetic head phantom, written as a DICOM series first
+    make demo CT=path/to/ct   your own scan (DICOM folder or file, .nrrd, .nii(.gz), .tif)
+
+Runs under the bpy module with the extension registered from this source tree,
+and drives it the way a script in Blender would: through its operators.
+Writes demo/out/facetissue_demo.blend and Workbench renders demo/out/*.png.
+"""
+
+import argparse
+import importlib
+import math
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+OUT = ROOT / "demo" / "out"
+
+
+def load_extension():
+    """Import this source tree as a package (its name is not fixed: it uses relative imports)."""
+    link_dir = pathlib.Path(tempfile.mkdtemp(prefix="facetissue-demo-"))
+    (link_dir / "facetissue").symlink_to(ROOT, target_is_directory=True)
+    sys.path.insert(0, str(link_dir))
+    ext = importlib.import_module("facetissue")
+    ext.register()
+    return ext
+
+
+def make_phantom_dicom(ext, folder: pathlib.Path) -> pathlib.Path:
+    core = importlib.import_module(f"{ext.__name__}.facetissue_addon.phantom")
+    run = importlib.import_module(f"{ext.__name__}.facetissue_addon.progress").run
+    t = time.perf_counter()
+    phantom = core.HeadPhantom()
+    vol = run(phantom.volume())
+    run(core.write_dicom_series(vol, str(folder)))
+    print(f"demo: phantom {vol.summary()} written as DICOM to {folder} "
+          f"({time.perf_counter() - t:.1f} s)")
+    return folder
+
+
+def frame_camera(bpy, objects, direction, name):
+    """A camera looking along ``direction`` at the objects' bounding box."""
+    from mathutils import Vector
+
+    pts = [o.matrix_world @ Vector(c) for o in objects for c in o.bound_box]
+    lo = Vector([min(p[i] for p in pts) for i in range(3)])
+    hi = Vector([max(p[i] for p in pts) for i in range(3)])
+    centre, size = (lo + hi) / 2, (hi - lo).length
+    cam_data = bpy.data.cameras.new(name)
+    cam_data.lens = 85
+    cam = bpy.data.objects.new(name, cam_data)
+    bpy.context.scene.collection.objects.link(cam)
+    d = Vector(direction).normalized()
+    cam.location = centre - d * size * 2.2
+    cam.rotation_euler = d.to_track_quat('-Z', 'Y').to_euler()
+    return cam
+
+
+def cutaway(bpy, skin):
+    """Cut away the face's right half (patient's right, -X) to show the skull inside."""
+    from mathutils import Vector
+
+    me = bpy.data.meshes.new("Cutter")
+    bm_coords = [Vector(c) for c in ((-1, -1, -1), (0, -1, -1), (0, 1, -1), (-1, 1, -1),
+                                     (-1, -1, 1), (0, -1, 1), (0, 1, 1), (-1, 1, 1))]
+    me.from_pydata(bm_coords, [], [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5),
+                                    (2, 3, 7, 6), (3, 0, 4, 7)])
+    cutter = bpy.data.objects.new("Cutter", me)
+    bpy.context.scene.collection.objects.link(cutter)
+    cutter.hide_render = True
+    cutter.hide_set(True)
+    mod = skin.modifiers.new("Cutaway", 'BOOLEAN')
+    mod.operation = 'DIFFERENCE'
+    mod.object = cutter
+    mod.solver = 'EXACT' if 'EXACT' in {i.identifier for i in
+                                         mod.bl_rna.properties['solver'].enum_items} else mod.solver
+    return mod
+
+
+def render(bpy, cam, path: pathlib.Path):
+    scene = bpy.context.scene
+    scene.camera = cam
+    scene.render.engine = 'BLENDER_WORKBENCH'
+    scene.render.resolution_x, scene.render.resolution_y = 900, 900
+    scene.render.film_transparent = False
+    shading = scene.display.shading
+    shading.light = 'STUDIO'
+    shading.color_type = 'MATERIAL'
+    shading.show_cavity = True
+    shading.show_object_outline = False
+    scene.display.render_aa = '8'
+    scene.view_settings.view_transform = 'Standard'  # keep the material colours as they are
+    scene.render.filepath = str(path)
+    bpy.ops.render.render(write_still=True)
+    print(f"demo: rendered {path}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ct", help="CT scan to import instead of the phantom")
+    parser.add_argument("--target-faces", type=int, default=50000)
+    args = parser.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    ext = load_extension()
+    import bpy
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    ct = pathlib.Path(args.ct) if args.ct else make_phantom_dicom(ext, OUT / "phantom_dicom")
+    t = time.perf_counter()
+    result = bpy.ops.facetissue.import_ct(filepath=str(ct), target_faces=args.target_faces)
+    if result != {'FINISHED'}:
+        sys.exit(f"demo: the import did not finish: {result}")
+    settings = bpy.context.scene.facetissue
+    print(f"demo: imported in {time.perf_counter() - t:.1f} s: {settings.ct_report}")
+    bone, skin = settings.ct_bone, settings.ct_skin
+    # Front view (the face looks along -Y, so the camera looks along +Y) and three-quarter.
+    front = frame_camera(bpy, [skin], (0.0, 1.0, 0.0), "Front")
+    a = math.radians(40)
+    left = frame_camera(bpy, [skin], (-math.sin(a), math.cos(a), -0.3), "Left three-quarter")
+    right = frame_camera(bpy, [skin], (math.sin(a), math.cos(a), -0.3), "Right three-quarter")
+    # Renders show the skin opaque; the translucent viewport colour stays in the file.
+    skin_mat = skin.data.materials[0]
+    alpha = skin_mat.diffuse_color[3]
+    skin_mat.diffuse_color[3] = 1.0
+    render(bpy, front, OUT / "ct_import_front.png")
+    cut = cutaway(bpy, skin)
+    render(bpy, right, OUT / "ct_import_cutaway.png")
+    cutter = cut.object
+    skin.modifiers.remove(cut)
+    bpy.data.objects.remove(cutter)
+    skin.hide_render = True
+    render(bpy, left, OUT / "ct_import_bone.png")
+    skin.hide_render = False
+    skin_mat.diffuse_color[3] = alpha
+    blend = OUT / "facetissue_demo.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    print(f"demo: saved {blend} (bone {len(bone.data.polygons):,}, skin "
+          f"{len(skin.data.polygons):,} triangles)")
+    ext.unregister()
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    main()
