@@ -10,7 +10,7 @@ TOOLS_PYTHON ?= $(if $(wildcard $(PY)),$(PY),python3)
 CT ?=
 DEMO_ARGS := $(if $(CT),--ct "$(CT)",)
 
-.PHONY: all venv test test-blender demo build bench lint clean
+.PHONY: all venv test test-blender test-gui demo build bench lint clean
 
 all: test
 
@@ -38,6 +38,13 @@ test-blender:
 	$(TOOLS_PYTHON) tools/build.py --platform linux-x64 --cli "$(BLENDER) --command extension"
 	HOME=$$(mktemp -d) $(BLENDER) -b --factory-startup --python-exit-code 1 \
 	  --python tests/blender_session.py -- $$(ls dist/facetissue-*-linux_x64.zip | tail -1) tests
+
+# The artist's side in a real Blender window (needs a display, e.g. real-blender exec --gui):
+# modal import, Esc cancels, progress in the status bar, one undo removes the import.
+test-gui:
+	$(TOOLS_PYTHON) tools/build.py --platform linux-x64 --cli "$(BLENDER) --command extension"
+	HOME=$$(mktemp -d) $(BLENDER) --factory-startup --enable-event-simulate \
+	  --python tests/gui_session.py -- $$(ls dist/facetissue-*-linux_x64.zip | tail -1) demo/out/gui
 
 demo: venv
 	$(PY) demo/run_demo.py $(DEMO_ARGS)

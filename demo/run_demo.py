@@ -9,35 +9,25 @@ Writes demo/out/facetissue_demo.blend and Workbench renders demo/out/*.png.
 """
 
 import argparse
-import importlib
 import math
 import os
 import pathlib
 import sys
-import tempfile
 import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "tools"))
+from devext import core, load_extension  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 OUT = ROOT / "demo" / "out"
 
 
-def load_extension():
-    """Import this source tree as a package (its name is not fixed: it uses relative imports)."""
-    link_dir = pathlib.Path(tempfile.mkdtemp(prefix="facetissue-demo-"))
-    (link_dir / "facetissue").symlink_to(ROOT, target_is_directory=True)
-    sys.path.insert(0, str(link_dir))
-    ext = importlib.import_module("facetissue")
-    ext.register()
-    return ext
-
-
 def make_phantom_dicom(ext, folder: pathlib.Path) -> pathlib.Path:
-    core = importlib.import_module(f"{ext.__name__}.facetissue_addon.phantom")
-    run = importlib.import_module(f"{ext.__name__}.facetissue_addon.progress").run
+    ph = core(ext, "phantom")
+    run = core(ext, "progress").run
     t = time.perf_counter()
-    phantom = core.HeadPhantom()
-    vol = run(phantom.volume())
-    run(core.write_dicom_series(vol, str(folder)))
+    vol = run(ph.HeadPhantom().volume())
+    run(ph.write_dicom_series(vol, str(folder)))
     print(f"demo: phantom {vol.summary()} written as DICOM to {folder} "
           f"({time.perf_counter() - t:.1f} s)")
     return folder

@@ -1,6 +1,6 @@
 """Bone and skin iso-surfaces from a CT volume: marching cubes, cleanup, decimation.
 
-Marching cubes runs slab by slab over the threshold's bounding box: memory
+Marching cubes runs slab by slab, each cropped to where the threshold is crossed: memory
 stays near the int16 volume, progress moves, and a cancel lands between slabs.
 Slab seams are welded exactly (both slabs interpolate the same shared edges).
 """
@@ -17,7 +17,7 @@ from .progress import Progress, Step
 from .volume import MM, Volume
 
 SLAB_SLICES = 16
-CHUNK_FACES = 150_000
+CHUNK_FACES = 100_000
 INTERMEDIATE_FACTOR = 4
 
 
@@ -41,40 +41,79 @@ def _axial_first(vol: Volume) -> tuple[np.ndarray, np.ndarray]:
     return np.transpose(vol.hu, order), affine
 
 
-def _bounding_box(hu: np.ndarray, threshold: float):
-    """The box of voxels above the threshold (one voxel of margin), and the number of
-    voxel edges the iso-surface crosses: one marching-cubes vertex each, about half a
-    triangle per vertex."""
-    any0 = np.zeros(hu.shape[0], bool)
-    any1 = np.zeros(hu.shape[1], bool)
-    any2 = np.zeros(hu.shape[2], bool)
+@dataclass
+class _Region:
+    """Where the iso-surface can be: slices with voxels above the threshold, each slice's
+    row and column extent (one voxel of margin), and an estimate of its triangle count
+    (one marching-cubes vertex per voxel edge crossed, about two triangles per vertex)."""
+
+    slices: slice
+    rows: np.ndarray  # (n_slices, 2) first and one-past-last row per slice
+    cols: np.ndarray
+    estimated_faces: int
+
+    def crop(self, s: int, e: int) -> tuple[slice, slice]:
+        """The in-plane box of slices s..e inclusive, as slices."""
+        r, c = self.rows[s:e + 1], self.cols[s:e + 1]
+        live = r[:, 1] > r[:, 0]
+        if not live.any():
+            return slice(0, 0), slice(0, 0)
+        return (slice(int(r[live, 0].min()), int(r[live, 1].max())),
+                slice(int(c[live, 0].min()), int(c[live, 1].max())))
+
+
+def _extent(any_: np.ndarray, n: int) -> np.ndarray:
+    """Per row of a (slices, n) boolean array: [first True - 1, last True + 2), clipped."""
+    has = any_.any(axis=1)
+    first = np.argmax(any_, axis=1)
+    last = n - np.argmax(any_[:, ::-1], axis=1)
+    out = np.stack([np.maximum(first - 1, 0), np.minimum(last + 1, n)], axis=1)
+    out[~has] = 0
+    return out
+
+
+def _region(hu: np.ndarray, threshold: float) -> _Region | None:
+    n0, n1, n2 = hu.shape
+    rows = np.zeros((n0, 2), np.int64)
+    cols = np.zeros((n0, 2), np.int64)
     crossings = 0
     prev = None
-    for s in range(0, hu.shape[0], SLAB_SLICES):
+    for s in range(0, n0, SLAB_SLICES):
         m = hu[s:s + SLAB_SLICES] > threshold
-        any0[s:s + SLAB_SLICES] = m.any(axis=(1, 2))
-        any1 |= m.any(axis=(0, 2))
-        any2 |= m.any(axis=(0, 1))
+        rows[s:s + len(m)] = _extent(m.any(axis=2), n1)
+        cols[s:s + len(m)] = _extent(m.any(axis=1), n2)
         crossings += int(np.count_nonzero(m[:, 1:] != m[:, :-1]))
         crossings += int(np.count_nonzero(m[:, :, 1:] != m[:, :, :-1]))
         crossings += int(np.count_nonzero(m[1:] != m[:-1]))
         if prev is not None:
             crossings += int(np.count_nonzero(prev != m[0]))
         prev = m[-1]
-    if not any0.any():
-        return None, 0
-    box = []
-    for a, n in zip((any0, any1, any2), hu.shape):
-        idx = np.flatnonzero(a)
-        box.append(slice(max(idx[0] - 1, 0), min(idx[-1] + 2, n)))
-    return tuple(box), 2 * crossings
+    live = np.flatnonzero(rows[:, 1] > rows[:, 0])
+    if len(live) == 0:
+        return None
+    slices = slice(max(int(live[0]) - 1, 0), min(int(live[-1]) + 2, n0))
+    return _Region(slices, rows, cols, 2 * crossings)
 
 
 _INPLANE = np.zeros((3, 3, 3), bool)
 _INPLANE[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
 
 
-def _fill_enclosed_air(field_: np.ndarray, threshold: float) -> int:
+class _Buffers:
+    """Arrays reused from slab to slab: fresh large arrays cost a page fault per page."""
+
+    def __init__(self):
+        self.flat: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape, dtype) -> np.ndarray:
+        size = int(np.prod(shape))
+        buf = self.flat.get(name)
+        if buf is None or buf.size < size or buf.dtype != np.dtype(dtype):
+            buf = self.flat[name] = np.empty(max(size, 1), dtype)
+        return buf[:size].reshape(shape)
+
+
+def _fill_enclosed_air(field_: np.ndarray, threshold: float, buffers: _Buffers) -> int:
     """Raise air enclosed within each axial slice above the threshold; return voxels changed.
 
     Airways, sinuses and nostrils are enclosed in the slices that cut them, so
@@ -83,17 +122,18 @@ def _fill_enclosed_air(field_: np.ndarray, threshold: float) -> int:
     """
     from scipy import ndimage
 
-    air = field_ <= threshold
-    labels, n = ndimage.label(air, structure=_INPLANE)
+    air = np.less_equal(field_, threshold, out=buffers.get("air", field_.shape, bool))
+    labels = buffers.get("labels", field_.shape, np.int32)
+    n = ndimage.label(air, structure=_INPLANE, output=labels)
     if n == 0:
         return 0
     outside = np.zeros(n + 1, bool)
     for edge in (labels[:, 0, :], labels[:, -1, :], labels[:, :, 0], labels[:, :, -1]):
         outside[np.unique(edge)] = True
     outside[0] = True
-    holes = ~outside[labels]
+    holes = np.take(~outside, labels, out=air)
     field_[holes] = np.float32(threshold + 1.0)
-    return int(holes.sum())
+    return int(np.count_nonzero(holes))
 
 
 class _Chunks:
@@ -119,6 +159,7 @@ class _Chunks:
         self.pending: list[tuple[np.ndarray, np.ndarray, int]] = []
         self.done: list[tuple[np.ndarray, np.ndarray]] = []
         self.raw_faces = 0
+        self.seconds_decimation = 0.0
 
     def add(self, verts: np.ndarray, faces: np.ndarray, first_slice: int):
         self.pending.append((verts, faces, first_slice))
@@ -143,8 +184,10 @@ class _Chunks:
         if self.target_faces and self.keep < 0.8:
             import fast_simplification
 
+            t = time.perf_counter()
             v_mm, f = fast_simplification.simplify(v_mm, f, target_reduction=1 - self.keep,
                                                    agg=8, preserve_border=True)
+            self.seconds_decimation += time.perf_counter() - t
         self.done.append((v_mm, np.ascontiguousarray(f, dtype=np.int32)))
 
     def merged(self) -> tuple[np.ndarray, np.ndarray]:
@@ -156,53 +199,85 @@ class _Chunks:
         f = np.concatenate([f + np.int32(o) for (_, f), o in zip(self.done, offsets)])
         self.done = []
         if len(offsets) > 1:
-            # Chunk borders were kept bit for bit, so the shared vertices are exact duplicates.
-            v, inverse = np.unique(v, axis=0, return_inverse=True)
-            f = inverse.ravel().astype(np.int32)[f]
+            # Decimation kept the chunks' open borders as they were: weld the shared ones.
+            v, f = _merge_close(v, f, _border_vertices(f), 1e-4 * float(np.abs(self.a).max()))
         return v, f
 
 
-def _marching_cubes_slabs(hu: np.ndarray, box, threshold: float, outer_only: bool,
+def _marching_cubes_slabs(hu: np.ndarray, region: _Region, threshold: float, outer_only: bool,
                           chunks: _Chunks, start: float, stop: float) -> Step[int]:
     from skimage.measure import marching_cubes
 
-    k0, k1 = box[0].start, box[0].stop - 1  # inclusive range of slices
-    offsets = np.array([0, box[1].start, box[2].start], np.float32)
+    k0, k1 = region.slices.start, region.slices.stop - 1  # inclusive range of slices
     filled = 0
+    buffers = _Buffers()
     starts = list(range(k0, k1, SLAB_SLICES))
     for i, s in enumerate(starts):
         e = min(s + SLAB_SLICES, k1)
         yield Progress(start + (stop - start) * i / len(starts),
                        f"marching cubes, slices {s}-{e} of {hu.shape[0]}")
-        field_ = hu[s:e + 1, box[1], box[2]].astype(np.float32)
+        rows, cols = region.crop(s, e)
+        if rows.stop - rows.start < 2 or cols.stop - cols.start < 2:
+            chunks.flush()
+            continue
+        src = hu[s:e + 1, rows, cols]
+        field_ = buffers.get("field", src.shape, np.float32)
+        np.copyto(field_, src, casting="unsafe")
         if outer_only:
-            filled += _fill_enclosed_air(field_, threshold)
-        if not (field_.min() < threshold < field_.max()):
+            filled += _fill_enclosed_air(field_, threshold, buffers)
+        at_edge = (rows.start == 0 or cols.start == 0 or rows.stop == hu.shape[1]
+                   or cols.stop == hu.shape[2] or s == 0 or e == hu.shape[0] - 1)
+        # The crop has a margin below the threshold, except where it meets the scan's edge.
+        if at_edge and not field_.min() < threshold:
             chunks.flush()  # nothing here: what came before cannot weld to what comes after
             continue
         v, f, _n, _val = marching_cubes(field_, level=threshold, allow_degenerate=False)
-        del field_
-        v += offsets
-        v[:, 0] += s
+        v += np.array([s, rows.start, cols.start], np.float32)
         chunks.add(v, f.astype(np.int32), s)
     return filled
 
 
-def _weld_planes(v: np.ndarray, f: np.ndarray, planes: np.ndarray):
-    """Merge the vertices two slabs both made on their shared slice planes."""
-    on_seam = np.isin(v[:, 0], planes)
-    idx = np.flatnonzero(on_seam)
-    # One int64 key per position: slice (< 2^11), row and column in 1/4096 voxel (< 2^22 each).
-    q = np.round(v[idx].astype(np.float64) * [1.0, 4096.0, 4096.0]).astype(np.int64)
-    keys = (q[:, 0] << 44) | (q[:, 1] << 22) | q[:, 2]
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    remap = np.arange(len(v), dtype=f.dtype)
-    remap[idx] = idx[first[inverse.ravel()]]
+def _merge_close(v: np.ndarray, f: np.ndarray, candidates: np.ndarray, tol: float):
+    """Merge candidate vertices closer than ``tol``; drop faces that collapse, unused vertices.
+
+    Two slabs (or chunks) compute a shared vertex from the same two voxels but
+    in differently cropped frames, so the copies can differ in the last bit.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    remap = np.arange(len(v), dtype=np.int64)
+    if len(candidates) > 1:
+        pairs = cKDTree(v[candidates]).query_pairs(tol, output_type="ndarray")
+        if len(pairs):
+            n = len(candidates)
+            g = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])),
+                           shape=(n, n))
+            _, label = connected_components(g, directed=False)
+            first = np.full(label.max() + 1, n)
+            np.minimum.at(first, label, np.arange(n))
+            remap[candidates] = candidates[first[label]]
     f = remap[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
     used = np.zeros(len(v), bool)
     used[f.ravel()] = True
-    new_index = (np.cumsum(used) - 1).astype(f.dtype)
-    return v[used], new_index[f]
+    new_index = np.cumsum(used) - 1
+    return v[used], new_index[f].astype(np.int32)
+
+
+def _border_vertices(f: np.ndarray) -> np.ndarray:
+    """Vertices on open edges (edges of one triangle only)."""
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1).astype(np.int64)
+    keys = e[:, 0] << 32 | e[:, 1]
+    uniq, counts = np.unique(keys, return_counts=True)
+    once = uniq[counts == 1]
+    return np.unique(np.concatenate([once >> 32, once & 0xFFFFFFFF]))
+
+
+def _weld_planes(v: np.ndarray, f: np.ndarray, planes: np.ndarray):
+    """Merge the vertices two slabs both made on their shared slice planes."""
+    return _merge_close(v, f, np.flatnonzero(np.isin(v[:, 0], planes)), 1e-4)
 
 
 def _components(n_verts: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
@@ -278,17 +353,19 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
     t0 = time.perf_counter()
     hu, affine = _axial_first(vol)
     yield Progress(0.0, f"{name}: finding the {threshold:g} HU region")
-    box, estimated_faces = _bounding_box(hu, threshold)
+    region = _region(hu, threshold)
     lo, hi = float(vol.hu.min()), float(vol.hu.max())
-    if box is None or lo >= threshold:
+    if region is None or lo >= threshold:
         raise FaceTissueError(
             f"{vol.source}: no {name} surface at {threshold:g} HU: the scan's values are "
-            f"{lo:.0f} to {hi:.0f} HU, so nothing is {'above' if box is None else 'below'} "
+            f"{lo:.0f} to {hi:.0f} HU, so nothing is {'above' if region is None else 'below'} "
             "the threshold. Choose a threshold inside that range.")
-    mid = np.array([(b.start + b.stop) / 2 for b in box])
+    rows, cols = region.crop(region.slices.start, region.slices.stop - 1)
+    mid = np.array([(b.start + b.stop) / 2 for b in (region.slices, rows, cols)])
     centre_mm = (affine[:3, :3] @ mid + affine[:3, 3]) / MM  # keeps decimation coordinates small
-    chunks = _Chunks(affine, target_faces, estimated_faces, centre_mm)
-    filled = yield from _marching_cubes_slabs(hu, box, threshold, outer_only, chunks, 0.02, 0.45)
+    chunks = _Chunks(affine, target_faces, region.estimated_faces, centre_mm)
+    filled = yield from _marching_cubes_slabs(hu, region, threshold, outer_only, chunks,
+                                              0.02, 0.45)
     v_mm, f = chunks.merged()
     raw_faces = chunks.raw_faces
     t_mc = time.perf_counter()
@@ -312,9 +389,9 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
         "enclosed_air_voxels_filled": filled,
         "triangles": int(len(f)),
         "vertices": int(len(v_mm)),
-        "seconds_marching_cubes": t_mc - t0,
+        "seconds_iso_surface": t_mc - t0 - chunks.seconds_decimation,
         "seconds_cleanup": t_clean - t_mc,
-        "seconds_decimation": t_dec - t_clean,
+        "seconds_decimation": t_dec - t_clean + chunks.seconds_decimation,
     }
     yield Progress(1.0, f"{name}: {len(f):,} triangles")
     return Surface(name, ((np.asarray(v_mm, np.float64) + centre_mm) * MM).astype(np.float32),

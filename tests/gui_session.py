@@ -1,0 +1,139 @@
+"""The CT import as an artist meets it, in a real Blender window (under Xvfb).
+
+    HOME=$(mktemp -d) blender --factory-startup --enable-event-simulate \
+        --python tests/gui_session.py -- ZIP OUT_DIR
+
+Installs ZIP, then drives the UI from a timer: starts the modal import from the
+panel's operator, presses Esc (a simulated key event) and checks that nothing
+changed; imports again to the end, checks the status-bar progress was shown,
+undoes once and checks the import is gone. Screenshots go to OUT_DIR. Exits 0
+when every check passed, 1 otherwise, printing GUI-CHECK lines.
+"""
+
+import os
+import sys
+import tempfile
+import traceback
+
+import bpy
+
+zip_path, out_dir = sys.argv[sys.argv.index("--") + 1:][:2]
+os.makedirs(out_dir, exist_ok=True)
+failures = []
+state = {"phase": "setup", "ticks": 0, "status_seen": False}
+
+
+def check(ok, what):
+    print(f"GUI-CHECK {'ok  ' if ok else 'FAIL'} {what}", flush=True)
+    if not ok:
+        failures.append(what)
+
+
+def view3d():
+    win = bpy.context.window_manager.windows[0]
+    for area in win.screen.areas:
+        if area.type == 'VIEW_3D':
+            region = next(r for r in area.regions if r.type == 'WINDOW')
+            return win, area, region
+    raise RuntimeError("no 3D viewport in the startup file")
+
+
+def snapshot():
+    s = bpy.context.scene
+    return (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.collections),
+            s.facetissue.ct_bone is None, s.facetissue.ct_skin is None)
+
+
+def screenshot(name):
+    win, area, region = view3d()
+    with bpy.context.temp_override(window=win, area=area, region=region):
+        bpy.ops.screen.screenshot(filepath=os.path.join(out_dir, name))
+
+
+def start_import():
+    win, area, region = view3d()
+    settings = bpy.context.scene.facetissue
+    with bpy.context.temp_override(window=win, area=area, region=region):
+        return bpy.ops.facetissue.import_ct('INVOKE_DEFAULT', filepath=settings.ct_path,
+                                            target_faces=20000)
+
+
+def finish(code):
+    print(f"GUI-CHECK done: {len(failures)} failure(s)", flush=True)
+    os._exit(code)
+
+
+def tick():
+    try:
+        return step()
+    except Exception:  # a broken check must end the session, not hang it
+        traceback.print_exc()
+        failures.append("exception")
+        finish(1)
+
+
+def step():
+    phase = state["phase"]
+    state["ticks"] += 1
+    if phase == "setup":
+        from bl_ext.user_default.facetissue.facetissue_addon import phantom, progress
+
+        folder = tempfile.mkdtemp(prefix="ft-gui-ct-")
+        vol = progress.run(phantom.HeadPhantom(spacing=(1.5, 1.2, 1.2)).volume())
+        progress.run(phantom.write_dicom_series(vol, folder))
+        bpy.context.scene.facetissue.ct_path = folder
+        win, area, region = view3d()
+        area.spaces.active.show_region_ui = True
+        state["before"] = snapshot()
+        check(start_import() == {'RUNNING_MODAL'}, "the panel's import runs as a modal job")
+        state["phase"], state["ticks"] = "cancel", 0
+        return 0.05
+    if phase == "cancel":
+        if state["ticks"] == 2:
+            win = bpy.context.window_manager.windows[0]
+            win.event_simulate(type='ESC', value='PRESS')
+            win.event_simulate(type='ESC', value='RELEASE')
+            return 0.2
+        if state["ticks"] < 6:
+            return 0.1
+        check(snapshot() == state["before"], "Esc cancels and leaves the scene untouched")
+        bpy.ops.ed.undo_push(message="before import")
+        state["before"] = snapshot()
+        check(start_import() == {'RUNNING_MODAL'}, "import started again")
+        state["phase"], state["ticks"] = "run", 0
+        return 0.05
+    if phase == "run":
+        if bpy.context.scene.facetissue.ct_skin is None:
+            if state["ticks"] == 3:
+                from bl_ui.space_statusbar import STATUSBAR_HT_header
+
+                state["status_seen"] = (STATUSBAR_HT_header.draw.__name__ == "draw"
+                                        and STATUSBAR_HT_header.draw.__qualname__.startswith(
+                                            "_status_bar_draw"))
+                screenshot("gui_import_progress.png")
+            if state["ticks"] > 600:
+                check(False, "import finished within 60 s")
+                finish(1)
+            return 0.1
+        check(state["status_seen"], "progress was drawn in the status bar")
+        s = bpy.context.scene.facetissue
+        check(len(s.ct_skin.data.polygons) > 10000, "skin mesh made")
+        check(snapshot()[0] == state["before"][0] + 2, "two objects added")
+        state["phase"], state["ticks"] = "undo", 0
+        return 0.5
+    if phase == "undo":
+        if state["ticks"] == 1:
+            screenshot("gui_ct_panel.png")
+            win, area, region = view3d()
+            with bpy.context.temp_override(window=win, area=area, region=region):
+                bpy.ops.ed.undo()
+            return 0.5
+        check(snapshot() == state["before"], "one undo removes the whole import")
+        finish(1 if failures else 0)
+    return None
+
+
+bpy.ops.extensions.package_install_files(filepath=os.path.abspath(zip_path), repo="user_default",
+                                         enable_on_install=True)
+check("bl_ext.user_default.facetissue" in bpy.context.preferences.addons, "installed and enabled")
+bpy.app.timers.register(tick, first_interval=1.0)
