@@ -19,6 +19,11 @@ class CTImport:
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
+    def short_summary(self) -> str:
+        shape = "x".join(str(n) for n in self.volume.shape[::-1])
+        return (f"{shape} voxels: bone {len(self.bone.faces):,}, skin {len(self.skin.faces):,} "
+                f"triangles ({self.seconds:.1f} s)")
+
     def summary(self) -> str:
         return (f"{self.volume.summary()}; bone {len(self.bone.faces):,} and skin "
                 f"{len(self.skin.faces):,} triangles in {self.seconds:.1f} s")

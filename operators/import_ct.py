@@ -51,7 +51,7 @@ def add_ct_import(context, result, source: str):
     settings = scene.facetissue
     settings.ct_bone = bone
     settings.ct_skin = skin
-    settings.ct_report = result.summary()
+    settings.ct_report = result.short_summary()
     view_layer = context.view_layer
     for obj in view_layer.objects:
         obj.select_set(False)
@@ -59,6 +59,19 @@ def add_ct_import(context, result, source: str):
     skin.select_set(True)
     view_layer.objects.active = skin
     return bone, skin
+
+
+def frame_selected(context):
+    """Show the artist the new meshes: a head is small beside the default scene."""
+    window = context.window
+    if window is None:
+        return
+    for area in window.screen.areas:
+        if area.type == 'VIEW_3D':
+            region = next((r for r in area.regions if r.type == 'WINDOW'), None)
+            if region is not None:
+                with context.temp_override(window=window, area=area, region=region):
+                    bpy.ops.view3d.view_selected()
 
 
 class FACETISSUE_OT_import_ct(JobOperator, bpy.types.Operator, ImportHelper):
@@ -99,6 +112,8 @@ class FACETISSUE_OT_import_ct(JobOperator, bpy.types.Operator, ImportHelper):
 
     def finish(self, context, result):
         add_ct_import(context, result, self._path())
+        if self.use_modal:
+            frame_selected(context)
         context.scene.facetissue.ct_path = self._path()
         notes = "; ".join(result.notes)
         for note in result.notes:

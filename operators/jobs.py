@@ -19,8 +19,10 @@ def _status_bar_draw(progress: Progress, title: str):
     def draw(header, _context):
         layout = header.layout
         if "progress" in bpy.types.UILayout.bl_rna.functions:
-            layout.progress(factor=progress.fraction, type='BAR',
-                            text=f"{title}: {progress.message}")
+            row = layout.row()
+            row.ui_units_x = 24
+            row.progress(factor=progress.fraction, type='BAR',
+                         text=f"{title}: {progress.fraction:.0%} {progress.message}")
         else:
             layout.label(text=f"{title}: {progress.fraction:.0%} {progress.message}")
         layout.label(text="Esc to cancel", icon='EVENT_ESC')
@@ -111,7 +113,7 @@ class JobOperator:
             self._end(context)
             self.report({'WARNING'}, f"{self.job_title}: cancelled, nothing was changed")
             return {'CANCELLED'}
-        if event.type != 'TIMER' or event.timer is not self._timer:
+        if event.type != 'TIMER':
             return {'RUNNING_MODAL'}
         try:
             p = next(self._step)

@@ -20,7 +20,7 @@ import bpy
 zip_path, out_dir = sys.argv[sys.argv.index("--") + 1:][:2]
 os.makedirs(out_dir, exist_ok=True)
 failures = []
-state = {"phase": "setup", "ticks": 0, "status_seen": False}
+state = {"phase": "splash", "ticks": 0, "status_seen": False}
 
 
 def check(ok, what):
@@ -45,9 +45,17 @@ def snapshot():
 
 
 def screenshot(name):
-    win, area, region = view3d()
-    with bpy.context.temp_override(window=win, area=area, region=region):
-        bpy.ops.screen.screenshot(filepath=os.path.join(out_dir, name))
+    """The X screen as the artist sees it (Blender's own screenshot reads black under Xvfb)."""
+    import shutil
+    import subprocess
+
+    path = os.path.join(out_dir, name)
+    if shutil.which("import"):
+        subprocess.run(["import", "-window", "root", path], check=True, timeout=30)
+    else:
+        win, area, region = view3d()
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.screen.screenshot(filepath=path)
 
 
 def start_import():
@@ -75,6 +83,14 @@ def tick():
 def step():
     phase = state["phase"]
     state["ticks"] += 1
+    if phase == "splash":
+        # a fresh profile opens with the splash screen: a click beside it closes it
+        win = bpy.context.window_manager.windows[0]
+        win.event_simulate(type='MOUSEMOVE', value='NOTHING', x=40, y=win.height // 2)
+        win.event_simulate(type='LEFTMOUSE', value='PRESS', x=40, y=win.height // 2)
+        win.event_simulate(type='LEFTMOUSE', value='RELEASE', x=40, y=win.height // 2)
+        state["phase"] = "setup"
+        return 0.5
     if phase == "setup":
         from bl_ext.user_default.facetissue.facetissue_addon import phantom, progress
 
@@ -84,6 +100,12 @@ def step():
         bpy.context.scene.facetissue.ct_path = folder
         win, area, region = view3d()
         area.spaces.active.show_region_ui = True
+        sidebar = next(r for r in area.regions if r.type == 'UI')
+        if "active_panel_category" in sidebar.bl_rna.properties:
+            try:
+                sidebar.active_panel_category = "Face Tissue"
+            except (TypeError, AttributeError):  # read-only in some versions
+                pass
         state["before"] = snapshot()
         check(start_import() == {'RUNNING_MODAL'}, "the panel's import runs as a modal job")
         state["phase"], state["ticks"] = "cancel", 0
@@ -123,6 +145,15 @@ def step():
         return 0.5
     if phase == "undo":
         if state["ticks"] == 1:
+            # open the sidebar's Face Tissue tab for the screenshot: click its label
+            win, area, region = view3d()
+            sidebar = next(r for r in area.regions if r.type == 'UI')
+            x, y = sidebar.x + sidebar.width - 8, sidebar.y + sidebar.height - 170
+            for kind, value in (('MOUSEMOVE', 'NOTHING'), ('LEFTMOUSE', 'PRESS'),
+                                ('LEFTMOUSE', 'RELEASE')):
+                win.event_simulate(type=kind, value=value, x=x, y=y)
+            return 0.5
+        if state["ticks"] == 2:
             screenshot("gui_ct_panel.png")
             win, area, region = view3d()
             with bpy.context.temp_override(window=win, area=area, region=region):
