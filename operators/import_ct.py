@@ -144,4 +144,17 @@ class FACETISSUE_OT_import_ct(JobOperator, bpy.types.Operator, ImportHelper):
         layout.prop(self, "target_faces")
 
 
-classes = (FACETISSUE_OT_import_ct,)
+class FACETISSUE_FH_ct(bpy.types.FileHandler):
+    """Drop a CT file (or a file of a DICOM series) on the 3D viewport to import it."""
+
+    bl_idname = "FACETISSUE_FH_ct"
+    bl_label = "CT Volume (Face Tissue)"
+    bl_import_operator = "facetissue.import_ct"
+    bl_file_extensions = ".nrrd;.nhdr;.nii;.nii.gz;.dcm;.ima"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return context.area is not None and context.area.type == 'VIEW_3D'
+
+
+classes = (FACETISSUE_OT_import_ct, FACETISSUE_FH_ct)
