@@ -52,24 +52,22 @@ def frame_camera(bpy, objects, direction, name):
 
 
 def cutaway(bpy, skin):
-    """Cut away the face's right half (patient's right, -X) to show the skull inside."""
-    from mathutils import Vector
+    """A copy of the skin with the patient's right half (-X) cut away, to show the skull."""
+    import bmesh
 
-    me = bpy.data.meshes.new("Cutter")
-    bm_coords = [Vector(c) for c in ((-1, -1, -1), (0, -1, -1), (0, 1, -1), (-1, 1, -1),
-                                     (-1, -1, 1), (0, -1, 1), (0, 1, 1), (-1, 1, 1))]
-    me.from_pydata(bm_coords, [], [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5),
-                                    (2, 3, 7, 6), (3, 0, 4, 7)])
-    cutter = bpy.data.objects.new("Cutter", me)
-    bpy.context.scene.collection.objects.link(cutter)
-    cutter.hide_render = True
-    cutter.hide_set(True)
-    mod = skin.modifiers.new("Cutaway", 'BOOLEAN')
-    mod.operation = 'DIFFERENCE'
-    mod.object = cutter
-    mod.solver = 'EXACT' if 'EXACT' in {i.identifier for i in
-                                         mod.bl_rna.properties['solver'].enum_items} else mod.solver
-    return mod
+    cut = skin.copy()
+    cut.data = skin.data.copy()
+    bpy.context.scene.collection.objects.link(cut)
+    bm = bmesh.new()
+    bm.from_mesh(cut.data)
+    geom = bm.verts[:] + bm.edges[:] + bm.faces[:]
+    centre_x = sum(v.co.x for v in bm.verts) / max(len(bm.verts), 1)
+    bmesh.ops.bisect_plane(bm, geom=geom, plane_co=(centre_x, 0, 0), plane_no=(-1, 0, 0),
+                           clear_outer=True)
+    bm.to_mesh(cut.data)
+    bm.free()
+    skin.hide_render = True
+    return cut
 
 
 def render(bpy, cam, path: pathlib.Path):
@@ -120,9 +118,9 @@ def main():
     render(bpy, front, OUT / "ct_import_front.png")
     cut = cutaway(bpy, skin)
     render(bpy, right, OUT / "ct_import_cutaway.png")
-    cutter = cut.object
-    skin.modifiers.remove(cut)
-    bpy.data.objects.remove(cutter)
+    cut_mesh = cut.data
+    bpy.data.objects.remove(cut)
+    bpy.data.meshes.remove(cut_mesh)
     skin.hide_render = True
     render(bpy, left, OUT / "ct_import_bone.png")
     skin.hide_render = False

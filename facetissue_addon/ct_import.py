@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 from .errors import FaceTissueError
 from .progress import Progress, Step, scaled
-from .surfaces import Surface, iso_surface
+from .surfaces import Surface, body_region, iso_surface
 from .volume import Volume, load_volume
 
 
@@ -37,10 +37,17 @@ def surfaces_from_volume(vol: Volume, bone_threshold: float = 300.0,
                               f"skin threshold ({skin_threshold:g} HU)")
     if target_faces < 0:
         raise FaceTissueError(f"target faces must be 0 (no decimation) or more, not {target_faces}")
+    yield Progress(0.0, "finding the body")
+    body = body_region(vol, skin_threshold)
+    if body is None:
+        raise FaceTissueError(
+            f"{vol.source}: no skin surface at {skin_threshold:g} HU: the scan's values are "
+            f"{float(vol.hu.min()):.0f} to {float(vol.hu.max()):.0f} HU, so nothing is above "
+            "the threshold. Choose a threshold inside that range.")
     bone = yield from scaled(iso_surface(vol, bone_threshold, "bone", outer_only=False,
-                                         target_faces=target_faces), 0.0, 0.5)
+                                         target_faces=target_faces, body=body), 0.05, 0.5)
     skin = yield from scaled(iso_surface(vol, skin_threshold, "skin", outer_only=True,
-                                         target_faces=target_faces), 0.5, 1.0)
+                                         target_faces=target_faces, body=body), 0.5, 1.0)
     return bone, skin
 
 

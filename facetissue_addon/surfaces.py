@@ -18,6 +18,10 @@ from .volume import MM, Volume
 
 SLAB_SLICES = 16
 CHUNK_FACES = 100_000
+COUCH_MAX_MM = 30.0  # couch and head boards are thinner than this front to back
+HEAD_SEARCH_MM = 60.0  # the top of the head is this close to the body's centre line
+HANG_MM = 20.0  # parts of the body joined only from below, such as an ear's rim
+COUCH_MIN_WIDTH_MM = 100.0  # a couch is at least this wide beside the body
 INTERMEDIATE_FACTOR = 4
 
 
@@ -72,7 +76,122 @@ def _extent(any_: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _region(hu: np.ndarray, threshold: float) -> _Region | None:
+class BodyRegion:
+    """Where the patient is: the largest body in a coarse grid, and a margin around it.
+
+    At the skin threshold the couch, head rests and holders are often joined to
+    the body by a few voxels of foam or padding; on a grid of 2x2x2 blocks,
+    where a block counts as solid when most of it is above the threshold,
+    those thin bridges vanish and the body is one piece on its own. Both
+    surfaces are taken inside it, so bone-dense rods in a couch or a holder
+    are not bone, and the skin does not wrap the couch.
+    """
+
+    def __init__(self, coarse: np.ndarray, shape: tuple[int, int, int]):
+        self.coarse = coarse
+        self.shape = shape
+
+    def fine(self, s: int, e: int, rows: slice, cols: slice) -> np.ndarray:
+        """The region over slices s..e inclusive and the given rows and columns."""
+        c = self.coarse[s // 2:e // 2 + 1, rows.start // 2:(rows.stop + 1) // 2,
+                        cols.start // 2:(cols.stop + 1) // 2]
+        f = c.repeat(2, axis=0).repeat(2, axis=1).repeat(2, axis=2)
+        return f[s % 2:s % 2 + e - s + 1, rows.start % 2:rows.start % 2 + rows.stop - rows.start,
+                 cols.start % 2:cols.start % 2 + cols.stop - cols.start]
+
+
+def _couch_levels(removed: np.ndarray, ap: int, block_mm: float) -> np.ndarray:
+    """Front-back levels that hold a couch: a band the opening removed across a wide
+    stretch of many slices. Where the body lies on the couch the opening cannot
+    part them (body and board make one long run); these levels can."""
+    from scipy import ndimage
+
+    other = 3 - ap  # the in-plane axis across the body
+    wide = removed.sum(axis=other) * block_mm >= COUCH_MIN_WIDTH_MM  # (slices, levels)
+    levels = wide.mean(axis=0) >= 0.3
+    levels = ndimage.binary_dilation(levels) if levels.any() else levels
+    shape = [1, 1, 1]
+    shape[ap] = len(levels)
+    return levels.reshape(shape)
+
+
+def _hung_from_the_head(solid: np.ndarray, superior_first: bool, block_mm: float) -> np.ndarray:
+    """The head and what hangs from it, slice by slice down from the top of the head.
+
+    Frames that stand on the couch beside the head (and touch the shoulders) join
+    the body only from below; they are left out above that join. The top of the
+    head is the first piece, going down, within HEAD_SEARCH_MM of the body's axis.
+    """
+    from scipy import ndimage
+
+    pieces, _n = ndimage.label(solid)
+    sizes = np.bincount(pieces.ravel())
+    sizes[0] = 0
+    largest = pieces == int(np.argmax(sizes))
+    idx = np.argwhere(largest[::4, ::2, ::2]) * [4, 2, 2]
+    axis = idx[:, 1:].mean(axis=0)  # the body's centre line, in (row, column)
+    labels, _n = ndimage.label(solid, structure=_INPLANE)
+    order = list(range(solid.shape[0]))
+    if not superior_first:
+        order.reverse()
+    rows, cols = np.indices(solid.shape[1:])
+    near_axis = np.hypot(rows - axis[0], cols - axis[1]) * block_mm < HEAD_SEARCH_MM
+    body = np.zeros_like(solid)
+    prev = None
+    for k in order:
+        lab = labels[k]
+        if prev is None:
+            keep = np.unique(lab[largest[k] & near_axis])
+        else:
+            keep = np.unique(lab[prev])
+        keep = keep[keep > 0]
+        if not len(keep):
+            if prev is not None:
+                break
+            continue
+        body[k] = np.isin(lab, keep)
+        prev = body[k]
+    # What hangs off the body within a short reach (the rim of an ear above its root).
+    reach = max(int(round(HANG_MM / block_mm)), 1)
+    return ndimage.binary_dilation(body, iterations=reach, mask=largest) | body
+
+
+def body_region(vol: Volume, threshold: float) -> BodyRegion | None:
+    """The body at the skin threshold (None when nothing is above it)."""
+    from scipy import ndimage
+
+    hu, affine = _axial_first(vol)
+    n0, n1, n2 = hu.shape
+    c0, c1, c2 = (n0 + 1) // 2, (n1 + 1) // 2, (n2 + 1) // 2
+    solid = np.zeros((c0, c1, c2), bool)
+    for s in range(0, n0, SLAB_SLICES):  # SLAB_SLICES is even: slabs hold whole blocks
+        m = hu[s:s + SLAB_SLICES] > threshold
+        k = len(m)
+        pad = np.zeros((k + k % 2, 2 * c1, 2 * c2), np.uint8)
+        pad[:k, :n1, :n2] = m
+        counts = pad.reshape(pad.shape[0] // 2, 2, c1, 2, c2, 2).sum(axis=(1, 3, 5))
+        solid[s // 2:s // 2 + len(counts)] = counts >= 4
+    # A couch or head board is a band across the body's front-back axis, thinner than
+    # COUCH_MAX_MM and much wider than the body: an opening along that axis finds it,
+    # and its front-back levels are taken out everywhere, under the body too.
+    ap = 1 + int(np.argmax(np.abs(affine[1, 1:3])))  # array axis nearest world Y
+    block_mm = 2 * float(np.mean(np.linalg.norm(affine[:3, 1:3], axis=0))) / MM
+    step_mm = 2 * np.linalg.norm(affine[:3, ap]) / MM
+    shape = [1, 1, 1]
+    shape[ap] = max(int(np.ceil(COUCH_MAX_MM / step_mm)), 1)
+    opened = ndimage.binary_opening(solid, structure=np.ones(shape, bool))
+    candidate = solid & ~_couch_levels(solid & ~opened, ap, block_mm)
+    del opened
+    if not candidate.any():
+        return None
+    body = _hung_from_the_head(candidate, affine[2, 0] < 0, block_mm)
+
+    # One block of margin takes in the partial-volume voxels at the body's surface.
+    body = ndimage.binary_dilation(body, structure=np.ones((3, 3, 3), bool))
+    return BodyRegion(body, hu.shape)
+
+
+def _region(hu: np.ndarray, threshold: float, body: BodyRegion | None) -> _Region | None:
     n0, n1, n2 = hu.shape
     rows = np.zeros((n0, 2), np.int64)
     cols = np.zeros((n0, 2), np.int64)
@@ -80,6 +199,8 @@ def _region(hu: np.ndarray, threshold: float) -> _Region | None:
     prev = None
     for s in range(0, n0, SLAB_SLICES):
         m = hu[s:s + SLAB_SLICES] > threshold
+        if body is not None:
+            m &= body.fine(s, s + len(m) - 1, slice(0, n1), slice(0, n2))
         rows[s:s + len(m)] = _extent(m.any(axis=2), n1)
         cols[s:s + len(m)] = _extent(m.any(axis=1), n2)
         crossings += int(np.count_nonzero(m[:, 1:] != m[:, :-1]))
@@ -205,7 +326,8 @@ class _Chunks:
 
 
 def _marching_cubes_slabs(hu: np.ndarray, region: _Region, threshold: float, outer_only: bool,
-                          chunks: _Chunks, start: float, stop: float) -> Step[int]:
+                          body: BodyRegion | None, chunks: _Chunks, start: float,
+                          stop: float) -> Step[int]:
     from skimage.measure import marching_cubes
 
     k0, k1 = region.slices.start, region.slices.stop - 1  # inclusive range of slices
@@ -223,10 +345,13 @@ def _marching_cubes_slabs(hu: np.ndarray, region: _Region, threshold: float, out
         src = hu[s:e + 1, rows, cols]
         field_ = buffers.get("field", src.shape, np.float32)
         np.copyto(field_, src, casting="unsafe")
+        if body is not None:  # outside the body is air, whatever the couch holds
+            field_[~body.fine(s, e, rows, cols)] = np.float32(-1024.0)
         if outer_only:
             filled += _fill_enclosed_air(field_, threshold, buffers)
-        at_edge = (rows.start == 0 or cols.start == 0 or rows.stop == hu.shape[1]
-                   or cols.stop == hu.shape[2] or s == 0 or e == hu.shape[0] - 1)
+        at_edge = (body is not None or rows.start == 0 or cols.start == 0
+                   or rows.stop == hu.shape[1] or cols.stop == hu.shape[2] or s == 0
+                   or e == hu.shape[0] - 1)
         # The crop has a margin below the threshold, except where it meets the scan's edge.
         if at_edge and not field_.min() < threshold:
             chunks.flush()  # nothing here: what came before cannot weld to what comes after
@@ -342,18 +467,20 @@ def decimate(verts: np.ndarray, faces: np.ndarray, target_faces: int):
 
 
 def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
-                target_faces: int, min_piece_fraction: float = 0.002) -> Step[Surface]:
+                target_faces: int, min_piece_fraction: float = 0.002,
+                body: BodyRegion | None = None) -> Step[Surface]:
     """One iso-surface in world metres, cleaned and decimated (generator: yields Progress).
 
     ``outer_only`` keeps only the outer body surface: air enclosed in a slice is
     filled and only pieces enclosing a body-sized volume are kept (the skin).
     Otherwise pieces smaller than ``min_piece_fraction`` of the largest are
-    removed (noise, specks of calcification).
+    removed (noise, specks of calcification). With ``body``, only what lies in
+    the body region is taken (see BodyRegion).
     """
     t0 = time.perf_counter()
     hu, affine = _axial_first(vol)
     yield Progress(0.0, f"{name}: finding the {threshold:g} HU region")
-    region = _region(hu, threshold)
+    region = _region(hu, threshold, body)
     lo, hi = float(vol.hu.min()), float(vol.hu.max())
     if region is None or lo >= threshold:
         raise FaceTissueError(
@@ -364,7 +491,7 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
     mid = np.array([(b.start + b.stop) / 2 for b in (region.slices, rows, cols)])
     centre_mm = (affine[:3, :3] @ mid + affine[:3, 3]) / MM  # keeps decimation coordinates small
     chunks = _Chunks(affine, target_faces, region.estimated_faces, centre_mm)
-    filled = yield from _marching_cubes_slabs(hu, region, threshold, outer_only, chunks,
+    filled = yield from _marching_cubes_slabs(hu, region, threshold, outer_only, body, chunks,
                                               0.02, 0.45)
     v_mm, f = chunks.merged()
     raw_faces = chunks.raw_faces

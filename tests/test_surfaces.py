@@ -123,7 +123,25 @@ def test_real_siemens_phantom_surfaces():
     result = core.progress.run(core.ct_import.import_ct(str(SIEMENS_DICOM)))
     skin, bone = result.skin, result.bone
     vols, n = enclosed_volume(skin)
-    assert n == 1 and vols[0] > 0.005  # one body (m^3), the couch and rods removed
+    assert n == 1 and vols[0] > 0.005  # one body (m^3)
+    # The couch board starts 105 mm behind the scanner's centre (+Y, posterior) and the
+    # holder's frames stand beside the head: neither is skin, nor bone.
+    assert skin.vertices[:, 1].max() < -0.1 and bone.vertices[:, 1].max() < -0.1
+    assert np.abs(bone.vertices[:, 0]).max() < 0.23
     assert len(skin.faces) == pytest.approx(50000, rel=0.01)
     assert len(bone.faces) == pytest.approx(50000, rel=0.01)
     assert enclosed_volume(bone)[0].sum() > 0
+
+
+def test_couch_touching_the_head_is_not_skin_or_bone():
+    """A couch plate pressed against the back of the head: the skin stops at the head."""
+    ph = core.phantom.HeadPhantom(spacing=(1.5, 1.2, 1.2), couch_y=(94.0, 104.0))
+    vol = core.progress.run(ph.volume())
+    result = core.progress.run(core.ct_import.import_ct("", volume=vol, target_faces=20000))
+    back = (ph.skin_centre[1] + ph.skin_radii[1]) / 1000  # the head's back, +Y
+    assert result.skin.vertices[:, 1].max() < back + 0.002
+    assert result.skin.vertices[:, 0].max() < (ph.skin_radii[0] + 2) / 1000  # not couch-wide
+    d = ph.skin_distance(result.skin.vertices.astype(np.float64)) * 1000
+    far = ~ph.near_features(result.skin.vertices.astype(np.float64))
+    # where the plate presses on the head the skin follows the plate's face
+    assert np.median(d[far]) < 0.5
