@@ -77,10 +77,14 @@ def stages(path: str) -> dict:
     vol = run(core(ext, "volume").load_volume(path))
     read = time.perf_counter() - t
     out = {"read": read, "volume_bytes": int(vol.hu.nbytes), "shape": list(vol.shape)}
-    iso = dec = 0.0
+    surfaces = core(ext, "surfaces")
+    t = time.perf_counter()
+    body = surfaces.body_region(vol, THRESHOLDS[1])
+    out["body_region"] = time.perf_counter() - t
+    iso, dec = out["body_region"], 0.0
     for thr, outer in zip(THRESHOLDS, (False, True)):
-        s = run(core(ext, "surfaces").iso_surface(vol, thr, "s", outer_only=outer,
-                                                  target_faces=TARGET))
+        s = run(surfaces.iso_surface(vol, thr, "s", outer_only=outer, target_faces=TARGET,
+                                     body=body))
         iso += s.stats["seconds_iso_surface"]
         dec += s.stats["seconds_decimation"]
         out[f"mc_faces_{thr:g}"] = s.stats["marching_cubes_triangles"]
@@ -175,7 +179,8 @@ def main():
             print(f"\n{name}: {shape} voxels, marching-cubes triangles "
                   f"bone {st['mc_faces_300']:,} skin {st['mc_faces_-300']:,}")
             print(f"  ours  total {mine['total']:6.2f} s (read {st['read']:.2f}, iso-surface "
-                  f"{st['iso_surface']:.2f}, decimation {st['decimation']:.2f}), faces "
+                  f"{st['iso_surface']:.2f} of which body region {st['body_region']:.2f}, "
+                  f"decimation {st['decimation']:.2f}), faces "
                   f"{mine['bone_faces']:,}/{mine['skin_faces']:,}")
             print(f"  vtk   total {vtk_['total']:6.2f} s (flying edges {vtk_['flying_edges']:.2f}, "
                   f"clean+quadric {vtk_['clean_and_decimate']:.2f}), faces "

@@ -1,8 +1,9 @@
 """Bone and skin iso-surfaces from a CT volume: marching cubes, cleanup, decimation.
 
 Marching cubes runs slab by slab, each cropped to where the threshold is crossed: memory
-stays near the int16 volume, progress moves, and a cancel lands between slabs.
-Slab seams are welded exactly (both slabs interpolate the same shared edges).
+stays near the int16 volume, progress moves, and a cancel lands between slabs. Slab
+seams are welded (both slabs interpolate the same shared voxel edges, in frames that
+differ only by their crop).
 """
 
 from __future__ import annotations
@@ -77,19 +78,14 @@ def _extent(any_: np.ndarray, n: int) -> np.ndarray:
 
 
 class BodyRegion:
-    """Where the patient is: the largest body in a coarse grid, and a margin around it.
+    """Where the patient is, on a grid of 2x2x2 voxel blocks (see ``body_region``).
 
-    At the skin threshold the couch, head rests and holders are often joined to
-    the body by a few voxels of foam or padding; on a grid of 2x2x2 blocks,
-    where a block counts as solid when most of it is above the threshold,
-    those thin bridges vanish and the body is one piece on its own. Both
-    surfaces are taken inside it, so bone-dense rods in a couch or a holder
-    are not bone, and the skin does not wrap the couch.
+    Both surfaces are taken inside it: bone-dense rods in a couch or a holder are
+    not bone, and the skin does not wrap the couch.
     """
 
-    def __init__(self, coarse: np.ndarray, shape: tuple[int, int, int]):
+    def __init__(self, coarse: np.ndarray):
         self.coarse = coarse
-        self.shape = shape
 
     def fine(self, s: int, e: int, rows: slice, cols: slice) -> np.ndarray:
         """The region over slices s..e inclusive and the given rows and columns."""
@@ -151,25 +147,35 @@ def _hung_from_the_head(solid: np.ndarray, superior_first: bool, block_mm: float
             continue
         body[k] = np.isin(lab, keep)
         prev = body[k]
+    if not body.any():  # no head at the top of the scan: the largest piece will do
+        return largest
     # What hangs off the body within a short reach (the rim of an ear above its root).
     reach = max(int(round(HANG_MM / block_mm)), 1)
     return ndimage.binary_dilation(body, iterations=reach, mask=largest) | body
 
 
 def body_region(vol: Volume, threshold: float) -> BodyRegion | None:
-    """The body at the skin threshold (None when nothing is above it)."""
+    """The body at the skin threshold (None when nothing is above it).
+
+    A block is solid when most of its voxels are above the threshold, so a few
+    voxels of foam or padding do not join things. Couch levels are taken out,
+    then the head and what hangs from it is the body, with one block of margin.
+    """
     from scipy import ndimage
 
     hu, affine = _axial_first(vol)
     n0, n1, n2 = hu.shape
     c0, c1, c2 = (n0 + 1) // 2, (n1 + 1) // 2, (n2 + 1) // 2
     solid = np.zeros((c0, c1, c2), bool)
+    pad = np.zeros((SLAB_SLICES, 2 * c1, 2 * c2), np.uint8)
     for s in range(0, n0, SLAB_SLICES):  # SLAB_SLICES is even: slabs hold whole blocks
-        m = hu[s:s + SLAB_SLICES] > threshold
+        m = hu[s:s + SLAB_SLICES]
         k = len(m)
-        pad = np.zeros((k + k % 2, 2 * c1, 2 * c2), np.uint8)
-        pad[:k, :n1, :n2] = m
-        counts = pad.reshape(pad.shape[0] // 2, 2, c1, 2, c2, 2).sum(axis=(1, 3, 5))
+        pad[:] = 0
+        np.greater(m, threshold, out=pad[:k, :n1, :n2], casting="unsafe")
+        counts = pad[0:k + k % 2:2] + pad[1:k + k % 2:2]
+        counts = counts[:, 0::2] + counts[:, 1::2]
+        counts = counts[:, :, 0::2] + counts[:, :, 1::2]
         solid[s // 2:s // 2 + len(counts)] = counts >= 4
     # A couch or head board is a band across the body's front-back axis, thinner than
     # COUCH_MAX_MM and much wider than the body: an opening along that axis finds it,
@@ -177,18 +183,24 @@ def body_region(vol: Volume, threshold: float) -> BodyRegion | None:
     ap = 1 + int(np.argmax(np.abs(affine[1, 1:3])))  # array axis nearest world Y
     block_mm = 2 * float(np.mean(np.linalg.norm(affine[:3, 1:3], axis=0))) / MM
     step_mm = 2 * np.linalg.norm(affine[:3, ap]) / MM
-    shape = [1, 1, 1]
-    shape[ap] = max(int(np.ceil(COUCH_MAX_MM / step_mm)), 1)
-    opened = ndimage.binary_opening(solid, structure=np.ones(shape, bool))
+    length = 2 * int(np.ceil(COUCH_MAX_MM / step_mm / 2)) + 1  # odd: a centred window
+    # Opening by a line, as running minimum then maximum: linear in the grid's size.
+    opened = ndimage.maximum_filter1d(
+        ndimage.minimum_filter1d(solid.view(np.uint8), length, axis=ap, mode="constant"),
+        length, axis=ap, mode="constant").view(bool)
     candidate = solid & ~_couch_levels(solid & ~opened, ap, block_mm)
     del opened
     if not candidate.any():
         return None
     body = _hung_from_the_head(candidate, affine[2, 0] < 0, block_mm)
 
-    # One block of margin takes in the partial-volume voxels at the body's surface.
-    body = ndimage.binary_dilation(body, structure=np.ones((3, 3, 3), bool))
-    return BodyRegion(body, hu.shape)
+    # One block of margin takes in the partial-volume voxels at the body's surface
+    # (a 3x3x3 dilation, as running maxima along each axis).
+    body = body.view(np.uint8)
+    for axis in range(3):
+        body = ndimage.maximum_filter1d(body, 3, axis=axis, mode="constant")
+    body = body.view(bool)
+    return BodyRegion(body)
 
 
 def _region(hu: np.ndarray, threshold: float, body: BodyRegion | None) -> _Region | None:
