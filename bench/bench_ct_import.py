@@ -15,7 +15,10 @@ not counted, which favours the peer). vtkQuadricDecimation leaves raw
 flying-edges output undecimated (it has duplicate points), so vtkCleanPolyData
 runs first, as the cheapest pipeline that reaches the target.
 Prints both times and the ratios; the goals are total <= 0.35x the peer,
-iso-surface stage <= 2x vtkFlyingEdges3D, peak memory <= 3x the int16 volume.
+iso-surface stage <= 2x vtkFlyingEdges3D, peak memory <= 3x the int16 volume. The
+iso-surface stage is marching cubes with its slab crops, air fill and seam welds;
+finding the body region (couch removal, which the peer does not do at all) is shown
+on its own. Stage times are the best of three runs, as is flying edges.
 """
 
 import argparse
@@ -67,8 +70,8 @@ def ours(path: str) -> dict:
             "bone_faces": len(s.ct_bone.data.polygons), "skin_faces": len(s.ct_skin.data.polygons)}
 
 
-def stages(path: str) -> dict:
-    """Our stage times, from the core directly."""
+def stages(path: str, repeats: int = 3) -> dict:
+    """Our stage times, from the core directly (the best of ``repeats`` for each)."""
     from devext import core, load_extension
 
     ext = load_extension(register=False)
@@ -78,21 +81,24 @@ def stages(path: str) -> dict:
     read = time.perf_counter() - t
     out = {"read": read, "volume_bytes": int(vol.hu.nbytes), "shape": list(vol.shape)}
     surfaces = core(ext, "surfaces")
-    t = time.perf_counter()
-    body = surfaces.body_region(vol, THRESHOLDS[1])
-    out["body_region"] = time.perf_counter() - t
-    iso, dec = out["body_region"], 0.0
-    for thr, outer in zip(THRESHOLDS, (False, True)):
-        s = run(surfaces.iso_surface(vol, thr, "s", outer_only=outer, target_faces=TARGET,
-                                     body=body))
-        iso += s.stats["seconds_iso_surface"]
-        dec += s.stats["seconds_decimation"]
-        out[f"mc_faces_{thr:g}"] = s.stats["marching_cubes_triangles"]
-    out.update(iso_surface=iso, decimation=dec)
+    best = {}
+    for _ in range(repeats):
+        t = time.perf_counter()
+        body = surfaces.body_region(vol, THRESHOLDS[1])
+        got = {"body_region": time.perf_counter() - t, "iso_surface": 0.0, "decimation": 0.0}
+        for thr, outer in zip(THRESHOLDS, (False, True)):
+            s = run(surfaces.iso_surface(vol, thr, "s", outer_only=outer, target_faces=TARGET,
+                                         body=body))
+            got["iso_surface"] += s.stats["seconds_iso_surface"]
+            got["decimation"] += s.stats["seconds_decimation"]
+            out[f"mc_faces_{thr:g}"] = s.stats["marching_cubes_triangles"]
+        best = {k: min(v, best.get(k, v)) for k, v in got.items()}
+    out.update(best)
     return out, vol
 
 
-def peer(vol) -> dict:
+def peer(vol, repeats: int = 3) -> dict:
+    """The VTK pipeline; flying edges timed as the best of ``repeats``."""
     import vtk
     from vtk.util import numpy_support
 
@@ -106,13 +112,17 @@ def peer(vol) -> dict:
     fe_t = dec_t = 0.0
     faces = []
     for thr in THRESHOLDS:
-        t = time.perf_counter()
-        fe = vtk.vtkFlyingEdges3D()
-        fe.SetInputData(img)
-        fe.SetValue(0, thr)
-        fe.ComputeNormalsOff()
-        fe.ComputeScalarsOff()
-        fe.Update()
+        best = None
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fe = vtk.vtkFlyingEdges3D()
+            fe.SetInputData(img)
+            fe.SetValue(0, thr)
+            fe.ComputeNormalsOff()
+            fe.ComputeScalarsOff()
+            fe.Update()
+            best = min(best or 1e9, time.perf_counter() - t)
+        t = time.perf_counter() - best
         t1 = time.perf_counter()
         clean = vtk.vtkCleanPolyData()
         clean.SetInputConnection(fe.GetOutputPort())
@@ -178,16 +188,18 @@ def main():
             shape = "x".join(str(n) for n in st["shape"][::-1])
             print(f"\n{name}: {shape} voxels, marching-cubes triangles "
                   f"bone {st['mc_faces_300']:,} skin {st['mc_faces_-300']:,}")
-            print(f"  ours  total {mine['total']:6.2f} s (read {st['read']:.2f}, iso-surface "
-                  f"{st['iso_surface']:.2f} of which body region {st['body_region']:.2f}, "
+            print(f"  ours  total {mine['total']:6.2f} s (read {st['read']:.2f}, body region "
+                  f"{st['body_region']:.2f}, iso-surface {st['iso_surface']:.2f}, "
                   f"decimation {st['decimation']:.2f}), faces "
                   f"{mine['bone_faces']:,}/{mine['skin_faces']:,}")
             print(f"  vtk   total {vtk_['total']:6.2f} s (flying edges {vtk_['flying_edges']:.2f}, "
                   f"clean+quadric {vtk_['clean_and_decimate']:.2f}), faces "
                   f"{vtk_['faces'][0]:,}/{vtk_['faces'][1]:,}; read not counted")
             print(f"  ratio total ours/vtk {mine['total'] / vtk_['total']:.3f}  (goal <= 0.35)")
+            with_body = (st["iso_surface"] + st["body_region"]) / vtk_["flying_edges"]
             print(f"  ratio iso-surface ours/flying edges "
-                  f"{st['iso_surface'] / vtk_['flying_edges']:.2f}  (goal <= 2)")
+                  f"{st['iso_surface'] / vtk_['flying_edges']:.2f}  (goal <= 2); with the "
+                  f"body region {with_body:.2f}")
             print(f"  peak memory {(mine['peak_extra_bytes']) / st['volume_bytes']:.2f}x the int16 "
                   f"volume ({st['volume_bytes'] / 2**20:.0f} MiB)  (goal <= 3)")
 
