@@ -1,0 +1,302 @@
+"""Step 2 of the pipeline: the skull as a cylindrical height map, and a closed exo-surface.
+
+Section 3 of the report. The cylinder's axis is world Z through ``center``. Theta
+starts at the face direction (-Y) and increases toward +X; column c holds theta_c,
+row r holds height z_r (row 0 the lowest). Each cell keeps the largest radius at
+which a ray from outside toward the axis meets the skull (its first hit), 0 where
+nothing is hit; the sampled points (the report's ip_array) follow from the radius.
+
+The map is made by slicing, as the report does: the triangles that cross each
+row's plane give a contour of segments, and each segment is rasterised into the
+columns whose rays it crosses, with the exact ray-segment intersection. That is
+the same answer as one ray cast per cell, in a few numpy passes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FaceTissueError
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class CylinderFrame:
+    """How cells map to space. Columns wrap around when the range is the full circle."""
+
+    center: tuple[float, float]  # x, y of the axis (metres)
+    theta_range: tuple[float, float]  # first and last theta (radians); (0, 2 pi) = full
+    z_range: tuple[float, float]  # heights of row 0 and of the last row (metres)
+    shape: tuple[int, int]  # rows (heights), columns (thetas)
+
+    @property
+    def full_circle(self) -> bool:
+        return abs(self.theta_range[1] - self.theta_range[0] - TWO_PI) < 1e-9
+
+    @property
+    def d_theta(self) -> float:
+        span = self.theta_range[1] - self.theta_range[0]
+        return span / self.shape[1] if self.full_circle else span / max(self.shape[1] - 1, 1)
+
+    @property
+    def d_z(self) -> float:
+        return (self.z_range[1] - self.z_range[0]) / max(self.shape[0] - 1, 1)
+
+    def thetas(self) -> np.ndarray:
+        return self.theta_range[0] + self.d_theta * np.arange(self.shape[1])
+
+    def heights(self) -> np.ndarray:
+        return self.z_range[0] + self.d_z * np.arange(self.shape[0])
+
+    def points(self, radius: np.ndarray) -> np.ndarray:
+        """World points (rows, columns, 3) of a radius map: the report's ip_array."""
+        t = self.thetas()
+        x = self.center[0] + radius * np.sin(t)[None, :]
+        y = self.center[1] - radius * np.cos(t)[None, :]
+        z = np.broadcast_to(self.heights()[:, None], radius.shape)
+        return np.stack([x, y, z], axis=-1)
+
+
+def theta_of(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Theta in [0, 2 pi): 0 toward -Y, pi/2 toward +X."""
+    return np.mod(np.arctan2(x, -y), TWO_PI)
+
+
+def frame_for(vertices: np.ndarray, resolution_theta: int, resolution_height: int,
+              center: tuple[float, float] | None = None) -> CylinderFrame:
+    """A full-circle frame spanning the mesh's height, around ``center`` or the best one."""
+    if resolution_theta < 8 or resolution_height < 2:
+        raise FaceTissueError(f"a height map needs at least 8 x 2 cells, not "
+                              f"{resolution_theta} x {resolution_height}")
+    z0, z1 = float(vertices[:, 2].min()), float(vertices[:, 2].max())
+    if z1 <= z0:
+        raise FaceTissueError("the skull mesh is flat: it has no height to map")
+    if center is None:
+        center = (float(vertices[:, 0].min() + vertices[:, 0].max()) / 2,
+                  float(vertices[:, 1].min() + vertices[:, 1].max()) / 2)
+    # A hair inside the extremes, so the first and last rows cut the mesh.
+    pad = (z1 - z0) * 1e-4
+    return CylinderFrame(center, (0.0, TWO_PI), (z0 + pad, z1 - pad),
+                         (int(resolution_height), int(resolution_theta)))
+
+
+def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 5,
+                          reach: float = 0.15, cells: int = 48) -> tuple[float, float]:
+    """The axis position near the middle from which the skull is seen least obliquely.
+
+    Where rays from outside meet the surface at a grazing angle, the height map
+    jumps and hides the surface behind: a radial shadow. Each candidate (a grid
+    within ``reach`` of the XY extent around the bounding box's centre) is scored by
+    a coarse map's mean slope |grad r| (r d theta and dz) over the cells it hits,
+    which is 0 for a circle around its centre.
+    """
+    lo, hi = vertices[:, :2].min(axis=0), vertices[:, :2].max(axis=0)
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    best, best_score = (float(mid[0]), float(mid[1])), np.inf
+    for fx in np.linspace(-reach, reach, steps):
+        for fy in np.linspace(-reach, reach, steps):
+            center = (float(mid[0] + fx * half[0]), float(mid[1] + fy * half[1]))
+            frame = frame_for(vertices, cells, cells, center)
+            r = radial_map(vertices, faces, frame).astype(np.float64)
+            hit = r > 0
+            slope_t = np.abs(np.roll(r, -1, axis=1) - r) / (np.maximum(r, 1e-9) * frame.d_theta)
+            slope_z = np.zeros_like(r)
+            slope_z[:-1] = np.abs(r[1:] - r[:-1]) / frame.d_z
+            steep = np.minimum(np.hypot(slope_t, slope_z), 10.0)
+            both = hit & np.roll(hit, -1, axis=1)
+            score = float(steep[both].mean()) if both.any() else np.inf
+            if score < best_score - 1e-12:
+                best, best_score = center, score
+    return best
+
+
+def radial_map(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
+               block_triangles: int = 1 << 16) -> np.ndarray:
+    """The radius of each cell's first hit from outside (metres), 0 where nothing is hit."""
+    if len(faces) == 0:
+        raise FaceTissueError("the skull mesh has no faces")
+    rows, cols = frame.shape
+    radius = np.zeros(rows * cols, np.float64)
+    z0, dz = frame.z_range[0], frame.d_z
+    cx, cy = frame.center
+    for s in range(0, len(faces), block_triangles):
+        tri = vertices[faces[s:s + block_triangles]].astype(np.float64)  # (T, 3, 3)
+        tz = tri[:, :, 2]
+        # rows whose plane z_r satisfies min z <= z_r < max z (half open: no double count)
+        r0 = np.ceil((tz.min(axis=1) - z0) / dz).astype(np.int64)
+        r1 = np.ceil((tz.max(axis=1) - z0) / dz).astype(np.int64) - 1
+        r0, r1 = np.maximum(r0, 0), np.minimum(r1, rows - 1)
+        count = np.maximum(r1 - r0 + 1, 0)
+        if count.sum() == 0:
+            continue
+        t_idx = np.repeat(np.arange(len(tri)), count)
+        row = np.repeat(r0, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
+                                                                         count))
+        z = z0 + dz * row
+        p = tri[t_idx]  # (P, 3, 3)
+        seg = _plane_segments(p, z)
+        a = seg[:, 0] - [cx, cy]
+        b = seg[:, 1] - [cx, cy]
+        _rasterise(a, b, row, frame, radius)
+    return radius.reshape(rows, cols).astype(np.float32)
+
+
+def _plane_segments(p: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Where each triangle crosses its plane: two XY points per triangle (P, 2, 2)."""
+    above = p[:, :, 2] > z[:, None]
+    # The lone vertex is the one on its own side; the segment joins its two edges.
+    lone = np.where(above.sum(axis=1) == 1, np.argmax(above, axis=1), np.argmin(above, axis=1))
+    i = np.arange(len(p))
+    v0 = p[i, lone]
+    v1 = p[i, (lone + 1) % 3]
+    v2 = p[i, (lone + 2) % 3]
+    out = np.empty((len(p), 2, 2))
+    for k, w in enumerate((v1, v2)):
+        t = (z - v0[:, 2]) / (w[:, 2] - v0[:, 2])
+        out[:, k] = v0[:, :2] + t[:, None] * (w[:, :2] - v0[:, :2])
+    return out
+
+
+def _rasterise(a: np.ndarray, b: np.ndarray, row: np.ndarray, frame: CylinderFrame,
+               radius: np.ndarray) -> None:
+    """Each segment a-b (relative to the axis) into the columns whose rays cross it."""
+    ta, tb = theta_of(a[:, 0], a[:, 1]), theta_of(b[:, 0], b[:, 1])
+    lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
+    wraps = hi - lo > math.pi  # the short way round passes theta = 0
+    lo, hi = np.where(wraps, hi, lo), np.where(wraps, lo + TWO_PI, hi)
+    t0, dt = frame.theta_range[0], frame.d_theta
+    c0 = np.ceil((lo - t0) / dt - 1e-9).astype(np.int64)
+    c1 = np.floor((hi - t0) / dt + 1e-9).astype(np.int64)
+    count = np.maximum(c1 - c0 + 1, 0)
+    if count.sum() == 0:
+        return
+    s_idx = np.repeat(np.arange(len(a)), count)
+    col = np.repeat(c0, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
+                                                                     count))
+    theta = t0 + dt * col
+    n_cols = frame.shape[1]
+    if frame.full_circle:
+        col = np.mod(col, n_cols)
+    keep = (col >= 0) & (col < n_cols)
+    s_idx, col, theta = s_idx[keep], col[keep], theta[keep]
+    u = np.stack([np.sin(theta), -np.cos(theta)], axis=1)
+    pa, d = a[s_idx], b[s_idx] - a[s_idx]
+    denom = u[:, 0] * d[:, 1] - u[:, 1] * d[:, 0]
+    ok = np.abs(denom) > 1e-18
+    s = np.where(ok, (pa[:, 0] * d[:, 1] - pa[:, 1] * d[:, 0]) / np.where(ok, denom, 1.0), 0.0)
+    good = ok & (s > 0)
+    np.maximum.at(radius, row[s_idx[good]] * n_cols + col[good], s[good])
+
+
+# -- closing holes -------------------------------------------------------------------------
+
+def _neighbour_sum(values: np.ndarray, wrap: bool) -> np.ndarray:
+    """Sum over the 8 neighbours; theta wraps on a full circle, heights do not."""
+    padded = np.pad(values, ((1, 1), (0, 0)))
+    padded = np.pad(padded, ((0, 0), (1, 1)), mode="wrap" if wrap else "constant")
+    h, w = values.shape
+    total = np.zeros_like(values)
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            if dr == 1 and dc == 1:
+                continue
+            total += padded[dr:dr + h, dc:dc + w]
+    return total
+
+
+def fill_by_badness(radius: np.ndarray, bad: np.ndarray, wrap: bool) -> np.ndarray:
+    """Section 3.3: bad cells, least bad first, take the mean of their valid neighbours.
+
+    Badness is the number of bad neighbours. Each round fills the bad cells of the
+    lowest badness that have a valid neighbour, until none are left.
+    """
+    r = np.where(bad, 0.0, radius).astype(np.float64)
+    bad = bad.copy()
+    if bad.all():
+        raise FaceTissueError("every cell of the height map is bad: nothing to fill from")
+    while bad.any():
+        valid = (~bad).astype(np.float64)
+        n_valid = _neighbour_sum(valid, wrap)
+        candidates = bad & (n_valid > 0)
+        if not candidates.any():
+            raise FaceTissueError("bad cells with no path to a valid cell remain")
+        badness = 8 - n_valid
+        least = badness[candidates].min()
+        take = candidates & (badness == least)
+        r[take] = (_neighbour_sum(r * valid, wrap)[take] / n_valid[take])
+        bad[take] = False
+    return r.astype(np.float32)
+
+
+def fill_biharmonic(radius: np.ndarray, bad: np.ndarray, wrap: bool) -> np.ndarray:
+    """A smooth inpainting of the bad cells (scikit-image), theta wrapping around."""
+    from skimage.restoration import inpaint_biharmonic
+
+    if bad.all():
+        raise FaceTissueError("every cell of the height map is bad: nothing to fill from")
+    if not bad.any():
+        return radius.astype(np.float32)
+    pad = radius.shape[1] // 4 if wrap else 0
+    img = np.pad(radius.astype(np.float64), ((0, 0), (pad, pad)), mode="wrap")
+    mask = np.pad(bad, ((0, 0), (pad, pad)), mode="wrap")
+    out = inpaint_biharmonic(img, mask)
+    return out[:, pad:pad + radius.shape[1]].astype(np.float32)
+
+
+def suggest_bad_cells(radius: np.ndarray, frame: CylinderFrame, depth: float = 0.004,
+                      width: float = 0.03) -> np.ndarray:
+    """No-hit cells and cavities: cells well below a closing of their neighbourhood.
+
+    ``depth`` (metres) below the grey closing with a disc ``width`` wide counts as a
+    cavity (orbits, nasal aperture); the result grows by one cell over the rims.
+    """
+    from scipy import ndimage
+
+    wrap = frame.full_circle
+    r_mean = float(np.median(radius[radius > 0])) if (radius > 0).any() else 0.0
+    cols = max(int(round(width / max(frame.d_theta * max(r_mean, 1e-6), 1e-9))), 3)
+    rows = max(int(round(width / frame.d_z)), 3)
+    yy, xx = np.ogrid[-1:1:rows * 1j, -1:1:cols * 1j]
+    disc = (yy ** 2 + xx ** 2) <= 1.0
+    hit = radius > 0
+    # no-hit cells sit at the level of their surroundings before the closing
+    base = np.where(hit, radius, 0.0)
+    pad_c = cols if wrap else 0
+    padded = np.pad(base, ((rows, rows), (0, 0)), mode="edge")
+    padded = np.pad(padded, ((0, 0), (pad_c, pad_c)), mode="wrap" if wrap else "edge")
+    closed = ndimage.grey_closing(padded, footprint=disc)
+    closed = closed[rows:rows + radius.shape[0], pad_c:pad_c + radius.shape[1]]
+    bad = ~hit | (closed - base > depth)
+    return ndimage.binary_dilation(bad, structure=np.ones((3, 3), bool))
+
+
+# -- the exo-surface mesh --------------------------------------------------------------------
+
+def grid_mesh(radius: np.ndarray, frame: CylinderFrame,
+              keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (N, 3) and outward triangles (F, 3) over the kept cells, seam welded.
+
+    A cell is kept where ``keep`` is true and its radius is positive; triangles with a
+    vertex in a dropped cell are dropped; unused vertices are removed.
+    """
+    rows, cols = radius.shape
+    ok = radius > 0 if keep is None else keep & (radius > 0)
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    c_next = np.roll(idx, -1, axis=1)
+    last = cols if frame.full_circle else cols - 1
+    a, b = idx[:-1, :last], c_next[:-1, :last]  # (r, c), (r, c+1)
+    c, d = idx[1:, :last], c_next[1:, :last]  # (r+1, c), (r+1, c+1)
+    # theta x z points outward, so (r,c) (r,c+1) (r+1,c) and (r,c+1) (r+1,c+1) (r+1,c)
+    tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                           np.stack([b, d, c], -1).reshape(-1, 3)])
+    flat_ok = ok.ravel()
+    tris = tris[flat_ok[tris].all(axis=1)]
+    pts = frame.points(radius.astype(np.float64)).reshape(-1, 3)
+    used = np.zeros(rows * cols, bool)
+    used[tris.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    return pts[used].astype(np.float32), new_index[tris].astype(np.int32)

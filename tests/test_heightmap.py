@@ -1,0 +1,94 @@
+"""The skull's cylindrical height map and the exo-surface built from it (core only so far)."""
+
+import numpy as np
+import pytest
+from conftest import core
+
+
+@pytest.fixture(scope="module")
+def skull(phantom_import):
+    return phantom_import.bone.vertices.astype(np.float64), phantom_import.bone.faces
+
+
+def test_slicing_equals_one_ray_cast_per_cell(skull):
+    """The sliced map is what BVHTree.ray_cast from outside toward the axis gives."""
+    import bpy  # noqa: F401  (mathutils comes with it)
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+
+    v, f = skull
+    hm = core.heightmap
+    frame = hm.frame_for(v, 64, 48, (0.0, 0.0))
+    radius = hm.radial_map(v, f, frame)
+    tree = BVHTree.FromPolygons(v.tolist(), f.tolist())
+    ref = np.zeros(frame.shape)
+    far = 0.5
+    for i, z in enumerate(frame.heights()):
+        for j, t in enumerate(frame.thetas()):
+            d = Vector((np.sin(t), -np.cos(t), 0.0))
+            hit = tree.ray_cast(Vector((0.0, 0.0, z)) + d * far, -d, far)
+            if hit[0] is not None:
+                ref[i, j] = far - hit[3]
+    assert np.array_equal(ref > 0, radius > 0)
+    np.testing.assert_allclose(radius, ref, atol=1e-6)
+    assert 0 < (radius == 0).sum() < 0.2 * radius.size  # the orbits and nose: no hit
+
+
+def test_theta_starts_at_the_face_and_turns_toward_patient_left(skull, phantom):
+    v, f = skull
+    hm = core.heightmap
+    frame = hm.frame_for(v, 360, 64, (0.0, 0.0))
+    r = hm.radial_map(v, f, frame)
+    row = np.argmin(np.abs(frame.heights() - phantom.marker_centre[2] / 1000))
+    col_left = 90  # theta = 90 degrees: +X, the patient's left, where the bump is
+    assert r[row, col_left] > r[row, 270] + 0.004
+    front = frame.points(r)[row, 0]
+    assert front[1] < -0.06 and abs(front[0]) < 1e-3  # column 0 looks at the face (-Y)
+
+
+def test_closed_exo_surface_over_the_holes(skull, phantom):
+    v, f = skull
+    hm = core.heightmap
+    frame = hm.frame_for(v, 256, 256, hm.least_shadowed_center(v, f))
+    radius = hm.radial_map(v, f, frame)
+    bad = hm.suggest_bad_cells(radius, frame)
+    assert bad[radius == 0].all()
+    for fill in (hm.fill_by_badness, hm.fill_biharmonic):
+        filled = fill(radius, bad, frame.full_circle)
+        assert (filled > 0).all()
+        pts, tris = hm.grid_mesh(filled, frame)
+        # closed around theta: every edge has two triangles except along the top and bottom rows
+        e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(e, axis=0, return_counts=True)
+        assert (counts == 1).sum() == 2 * frame.shape[1]
+        # outward and not degenerate
+        p0, p1, p2 = (pts[tris[:, i]].astype(np.float64) for i in range(3))
+        n = np.cross(p1 - p0, p2 - p0)
+        assert (np.linalg.norm(n, axis=1) > 0).all()
+        radial = (p0 + p1 + p2)[:, :2] / 3 - frame.center
+        assert (np.einsum("ij,ij->i", n[:, :2], radial) > 0).mean() > 0.99
+
+
+def test_exo_surface_accuracy_on_the_phantom(skull, phantom):
+    """Away from the holes the exo-surface keeps the input skull's accuracy; in them the
+    biharmonic fill follows the analytic skull and the report's neighbour mean sags."""
+    v, f = skull
+    hm = core.heightmap
+    frame = hm.frame_for(v, 512, 512, (0.0, 0.0))
+    radius = hm.radial_map(v, f, frame)
+    bad = hm.suggest_bad_cells(radius, frame)
+    outer = phantom.outer_skull_distance
+    on_skull = (radius > 0) & ~bad
+    pts = frame.points(radius.astype(np.float64))
+    input_error = np.median(outer(pts[on_skull]))  # sampled points lie on the input mesh
+    exo_pts, _tris = hm.grid_mesh(hm.fill_biharmonic(radius, bad, True), frame)
+    far = ~phantom.near_features(exo_pts.astype(np.float64), margin_mm=2.0)
+    added = np.median(outer(exo_pts[far].astype(np.float64))) - input_error
+    print(f"input {input_error * 1000:.3f} mm, exo-surface adds {added * 1000:.3f} mm")
+    assert added < 0.0001
+    holes = (radius == 0)
+    bi = frame.points(hm.fill_biharmonic(radius, bad, True).astype(np.float64))[holes]
+    mean = frame.points(hm.fill_by_badness(radius, bad, True).astype(np.float64))[holes]
+    bi_err, mean_err = np.median(outer(bi)), np.median(outer(mean))
+    print(f"in the holes: biharmonic {bi_err * 1000:.2f} mm, badness {mean_err * 1000:.2f} mm")
+    assert bi_err < input_error + 0.0005
