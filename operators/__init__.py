@@ -2,9 +2,9 @@
 
 import bpy
 
-from . import import_ct, properties
+from . import import_ct, properties, skull_surface
 
-_modules = (properties, import_ct)
+_modules = (properties, import_ct, skull_surface)
 classes = tuple(c for m in _modules for c in m.classes)
 
 

@@ -32,6 +32,22 @@ class FaceTissueSettings(bpy.types.PropertyGroup):
         description="Skin (outer body) surface extracted from the CT scan")
     ct_report: StringProperty(
         name="Last Import", description="Summary of the last CT import")
+    # Step 2: skull exo-surface
+    skull: PointerProperty(
+        name="Skull", type=bpy.types.Object, poll=_is_mesh,
+        description="The skull mesh to map (the CT bone when unset)")
+    height_map: PointerProperty(
+        name="Height Map", type=bpy.types.Image,
+        description="The skull's cylindrical height map (radius per theta and height)")
+    use_mask: PointerProperty(
+        name="Use Mask", type=bpy.types.Image,
+        description="Black cells are left out of the exo-surface altogether")
+    bad_mask: PointerProperty(
+        name="Bad Mask", type=bpy.types.Image,
+        description="Black cells are rejected and recomputed from their neighbours")
+    exo_surface: PointerProperty(
+        name="Exo-surface", type=bpy.types.Object, poll=_is_mesh,
+        description="The closed, smooth outer skull surface (the wall surface)")
 
 
 classes = (FaceTissueSettings,)

@@ -2,9 +2,9 @@
 
 import bpy
 
-from . import ct_panel
+from . import ct_panel, skull_panel
 
-classes = ct_panel.classes
+classes = ct_panel.classes + skull_panel.classes
 
 
 def menu_import(self, _context):
