@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from conftest import ft, scene_snapshot
 
 pytestmark = pytest.mark.bpy
