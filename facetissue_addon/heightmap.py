@@ -85,7 +85,7 @@ def frame_for(vertices: np.ndarray, resolution_theta: int, resolution_height: in
 
 
 def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 5,
-                          reach: float = 0.15, cells: int = 48) -> tuple[float, float]:
+                          reach: float = 0.15, cells: int = 40) -> tuple[float, float]:
     """The axis position near the middle from which the skull is seen least obliquely.
 
     Where rays from outside meet the surface at a grazing angle, the height map
@@ -94,6 +94,7 @@ def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 
     a coarse map's mean slope |grad r| (r d theta and dz) over the cells it hits,
     which is 0 for a circle around its centre.
     """
+    segments = contours(vertices, faces, frame_for(vertices, cells, cells, (0.0, 0.0)))
     lo, hi = vertices[:, :2].min(axis=0), vertices[:, :2].max(axis=0)
     mid, half = (lo + hi) / 2, (hi - lo) / 2
     best, best_score = (float(mid[0]), float(mid[1])), np.inf
@@ -101,7 +102,7 @@ def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 
         for fy in np.linspace(-reach, reach, steps):
             center = (float(mid[0] + fx * half[0]), float(mid[1] + fy * half[1]))
             frame = frame_for(vertices, cells, cells, center)
-            r = radial_map(vertices, faces, frame).astype(np.float64)
+            r = radial_map(vertices, faces, frame, segments).astype(np.float64)
             hit = r > 0
             slope_t = np.abs(np.roll(r, -1, axis=1) - r) / (np.maximum(r, 1e-9) * frame.d_theta)
             slope_z = np.zeros_like(r)
@@ -114,51 +115,64 @@ def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 
     return best
 
 
-def radial_map(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
-               block_triangles: int = 1 << 16) -> np.ndarray:
-    """The radius of each cell's first hit from outside (metres), 0 where nothing is hit."""
+def contours(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
+             block_triangles: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's plane cut through the mesh: XY segments (P, 2, 2) and their rows (P,).
+
+    The report's contours; they do not depend on where the axis is.
+    """
     if len(faces) == 0:
         raise FaceTissueError("the skull mesh has no faces")
-    rows, cols = frame.shape
-    radius = np.zeros(rows * cols, np.float64)
+    rows = frame.shape[0]
     z0, dz = frame.z_range[0], frame.d_z
-    cx, cy = frame.center
+    segs, seg_rows = [], []
     for s in range(0, len(faces), block_triangles):
         tri = vertices[faces[s:s + block_triangles]].astype(np.float64)  # (T, 3, 3)
-        tz = tri[:, :, 2]
+        # each triangle's corners bottom to top: every plane between crosses the long edge
+        # lo-hi, and lo-mid below the middle corner, mid-hi above it
+        order = np.argsort(tri[:, :, 2], axis=1)
+        tri = np.take_along_axis(tri, order[:, :, None], axis=1)
+        lo, mid, hi = tri[:, 0], tri[:, 1], tri[:, 2]
         # rows whose plane z_r satisfies min z <= z_r < max z (half open: no double count)
-        r0 = np.ceil((tz.min(axis=1) - z0) / dz).astype(np.int64)
-        r1 = np.ceil((tz.max(axis=1) - z0) / dz).astype(np.int64) - 1
-        r0, r1 = np.maximum(r0, 0), np.minimum(r1, rows - 1)
+        r0 = np.maximum(np.ceil((lo[:, 2] - z0) / dz).astype(np.int64), 0)
+        r1 = np.minimum(np.ceil((hi[:, 2] - z0) / dz).astype(np.int64) - 1, rows - 1)
         count = np.maximum(r1 - r0 + 1, 0)
         if count.sum() == 0:
             continue
         t_idx = np.repeat(np.arange(len(tri)), count)
-        row = np.repeat(r0, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
-                                                                         count))
+        row = np.repeat(r0, count) + _ramp(count)
         z = z0 + dz * row
-        p = tri[t_idx]  # (P, 3, 3)
-        seg = _plane_segments(p, z)
-        a = seg[:, 0] - [cx, cy]
-        b = seg[:, 1] - [cx, cy]
-        _rasterise(a, b, row, frame, radius)
-    return radius.reshape(rows, cols).astype(np.float32)
+        a, m, b = lo[t_idx], mid[t_idx], hi[t_idx]
+        seg = np.empty((len(z), 2, 2))
+        t = (z - a[:, 2]) / (b[:, 2] - a[:, 2])
+        seg[:, 0] = a[:, :2] + t[:, None] * (b[:, :2] - a[:, :2])
+        upper = z >= m[:, 2]
+        p = np.where(upper[:, None], m, a)
+        q = np.where(upper[:, None], b, m)
+        t = (z - p[:, 2]) / (q[:, 2] - p[:, 2])
+        seg[:, 1] = p[:, :2] + t[:, None] * (q[:, :2] - p[:, :2])
+        segs.append(seg)
+        seg_rows.append(row)
+    if not segs:
+        return np.zeros((0, 2, 2)), np.zeros(0, np.int64)
+    return np.concatenate(segs), np.concatenate(seg_rows)
 
 
-def _plane_segments(p: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Where each triangle crosses its plane: two XY points per triangle (P, 2, 2)."""
-    above = p[:, :, 2] > z[:, None]
-    # The lone vertex is the one on its own side; the segment joins its two edges.
-    lone = np.where(above.sum(axis=1) == 1, np.argmax(above, axis=1), np.argmin(above, axis=1))
-    i = np.arange(len(p))
-    v0 = p[i, lone]
-    v1 = p[i, (lone + 1) % 3]
-    v2 = p[i, (lone + 2) % 3]
-    out = np.empty((len(p), 2, 2))
-    for k, w in enumerate((v1, v2)):
-        t = (z - v0[:, 2]) / (w[:, 2] - v0[:, 2])
-        out[:, k] = v0[:, :2] + t[:, None] * (w[:, :2] - v0[:, :2])
-    return out
+def _ramp(count: np.ndarray) -> np.ndarray:
+    """0, 1, ..., count[i] - 1 for each i, concatenated."""
+    return np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+
+
+def radial_map(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
+               segments: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The radius of each cell's first hit from outside (metres), 0 where nothing is hit."""
+    seg, row = contours(vertices, faces, frame) if segments is None else segments
+    radius = np.zeros(frame.shape[0] * frame.shape[1], np.float64)
+    c = np.asarray(frame.center, np.float64)
+    for s in range(0, len(seg), 1 << 18):
+        part = seg[s:s + (1 << 18)]
+        _rasterise(part[:, 0] - c, part[:, 1] - c, row[s:s + (1 << 18)], frame, radius)
+    return radius.reshape(frame.shape).astype(np.float32)
 
 
 def _rasterise(a: np.ndarray, b: np.ndarray, row: np.ndarray, frame: CylinderFrame,
@@ -175,8 +189,7 @@ def _rasterise(a: np.ndarray, b: np.ndarray, row: np.ndarray, frame: CylinderFra
     if count.sum() == 0:
         return
     s_idx = np.repeat(np.arange(len(a)), count)
-    col = np.repeat(c0, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
-                                                                     count))
+    col = np.repeat(c0, count) + _ramp(count)
     theta = t0 + dt * col
     n_cols = frame.shape[1]
     if frame.full_circle:
