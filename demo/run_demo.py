@@ -88,10 +88,99 @@ def render(bpy, cam, path: pathlib.Path):
     print(f"demo: rendered {path}")
 
 
+def save_height_map(bpy, path: pathlib.Path):
+    """The height map in grey with the bad mask over it in red, as the artist sees them."""
+    import numpy as np
+    from PIL import Image
+
+    s = bpy.context.scene.facetissue
+    w, h = s.height_map.size
+    grey = np.empty(w * h * 4, np.float32)
+    s.height_map.pixels.foreach_get(grey)
+    grey = grey.reshape(h, w, 4)[::-1, :, 0]  # image row 0 is the bottom
+    bad = np.empty(w * h * 4, np.float32)
+    s.bad_mask.pixels.foreach_get(bad)
+    bad = bad.reshape(h, w, 4)[::-1, :, 0] < 0.5
+    rgb = np.repeat((grey * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    rgb[bad] = (0.5 * rgb[bad] + [120, 0, 0]).astype(np.uint8)
+    Image.fromarray(rgb).save(path)
+    print(f"demo: wrote {path}")
+
+
+def exo_surface_step(bpy, skin, bone, camera, fill: str):
+    """Step 2: height map, suggested bad mask, exo-surface; render the map and the surface."""
+    t = time.perf_counter()
+    for op, kw in ((bpy.ops.facetissue.height_map, {}),
+                   (bpy.ops.facetissue.suggest_bad_mask, {}),
+                   (bpy.ops.facetissue.build_exo_surface, {"fill": fill})):
+        if op(**kw) != {'FINISHED'}:
+            sys.exit(f"demo: {op.idname()} did not finish")
+    s = bpy.context.scene.facetissue
+    print(f"demo: exo-surface ({fill.lower()}) {len(s.exo_surface.data.polygons):,} triangles "
+          f"in {time.perf_counter() - t:.1f} s")
+    save_height_map(bpy, OUT / "height_map.png")
+    exo = s.exo_surface
+    mat = bpy.data.materials.get("FT Exo-surface") or bpy.data.materials.new("FT Exo-surface")
+    mat.diffuse_color = (0.55, 0.70, 0.85, 1.0)
+    exo.data.materials.clear()
+    exo.data.materials.append(mat)
+    skin.hide_render = bone.hide_render = True
+    render(bpy, camera, OUT / "exo_surface.png")
+    skin.hide_render = bone.hide_render = False
+
+
+SKULL_OBJ = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
+
+
+def real_skull_step(bpy, fill: str):
+    """The real skull mesh (CC BY 3.0, YahooJAPAN) through step 2, rendered before and after."""
+    import numpy as np
+
+    if not SKULL_OBJ.exists():
+        print(f"demo: {SKULL_OBJ} not there, the real skull's exo-surface is skipped")
+        return
+    bpy.ops.wm.read_homefile(use_empty=True)
+    v, f = [], []
+    with open(SKULL_OBJ) as fh:
+        for line in fh:
+            if line.startswith("v "):
+                v.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("f "):
+                f.append([int(x.split("/")[0]) - 1 for x in line.split()[1:4]])
+    v = np.array(v)
+    v = np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1) * 0.015  # y up, 1/15 size: LPS metres
+    me = bpy.data.meshes.new("Skull")
+    me.from_pydata(v.tolist(), [], f)
+    skull = bpy.data.objects.new("Skull", me)
+    bpy.context.scene.collection.objects.link(skull)
+    s = bpy.context.scene.facetissue
+    s.skull = skull
+    bpy.ops.facetissue.height_map()
+    bpy.ops.facetissue.suggest_bad_mask()
+    bpy.ops.facetissue.build_exo_surface(fill=fill)
+    bone = bpy.data.materials.new("Bone")
+    bone.diffuse_color = (0.90, 0.86, 0.76, 1.0)
+    exo = bpy.data.materials.new("Exo")
+    exo.diffuse_color = (0.55, 0.70, 0.85, 1.0)
+    skull.data.materials.clear()
+    skull.data.materials.append(bone)
+    s.exo_surface.data.materials.append(exo)
+    a = math.radians(30)
+    cam = frame_camera(bpy, [skull], (-math.sin(a), math.cos(a), -0.15), "Skull camera")
+    s.exo_surface.hide_render = True
+    render(bpy, cam, OUT / "real_skull.png")
+    s.exo_surface.hide_render = False
+    skull.hide_render = True
+    render(bpy, cam, OUT / "real_skull_exo_surface.png")
+    save_height_map(bpy, OUT / "real_skull_height_map.png")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ct", help="CT scan to import instead of the phantom")
     parser.add_argument("--target-faces", type=int, default=50000)
+    parser.add_argument("--fill", choices=["BADNESS", "BIHARMONIC"], default="BIHARMONIC",
+                        help="how the exo-surface closes the skull's holes")
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     ext = load_extension()
@@ -125,10 +214,12 @@ def main():
     render(bpy, left, OUT / "ct_import_bone.png")
     skin.hide_render = False
     skin_mat.diffuse_color[3] = alpha
+    exo_surface_step(bpy, skin, bone, left, args.fill)
     blend = OUT / "facetissue_demo.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     print(f"demo: saved {blend} (bone {len(bone.data.polygons):,}, skin "
           f"{len(skin.data.polygons):,} triangles)")
+    real_skull_step(bpy, args.fill)
     ext.unregister()
 
 

@@ -261,11 +261,12 @@ def fill_biharmonic(radius: np.ndarray, bad: np.ndarray, wrap: bool) -> np.ndarr
 
 
 def suggest_bad_cells(radius: np.ndarray, frame: CylinderFrame, depth: float = 0.004,
-                      width: float = 0.03) -> np.ndarray:
+                      width: float = 0.03, rim: float = 0.003) -> np.ndarray:
     """No-hit cells and cavities: cells well below a closing of their neighbourhood.
 
     ``depth`` (metres) below the grey closing with a disc ``width`` wide counts as a
-    cavity (orbits, nasal aperture); the result grows by one cell over the rims.
+    cavity (orbits, nasal aperture); the result grows by ``rim`` (metres) over the
+    rounded rims of the holes, so the fill starts from the skull's full height.
     """
     from scipy import ndimage
 
@@ -284,17 +285,24 @@ def suggest_bad_cells(radius: np.ndarray, frame: CylinderFrame, depth: float = 0
     closed = ndimage.grey_closing(padded, footprint=disc)
     closed = closed[rows:rows + radius.shape[0], pad_c:pad_c + radius.shape[1]]
     bad = ~hit | (closed - base > depth)
-    return ndimage.binary_dilation(bad, structure=np.ones((3, 3), bool))
+    cell = min(frame.d_theta * max(r_mean, 1e-6), frame.d_z)
+    grow = max(int(round(rim / cell)), 1)
+    if wrap:
+        bad = np.pad(bad, ((0, 0), (grow, grow)), mode="wrap")
+    bad = ndimage.binary_dilation(bad, structure=np.ones((3, 3), bool), iterations=grow)
+    return bad[:, grow:grow + radius.shape[1]] if wrap else bad
 
 
 # -- the exo-surface mesh --------------------------------------------------------------------
 
-def grid_mesh(radius: np.ndarray, frame: CylinderFrame,
-              keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def grid_mesh(radius: np.ndarray, frame: CylinderFrame, keep: np.ndarray | None = None,
+              caps: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (N, 3) and outward triangles (F, 3) over the kept cells, seam welded.
 
     A cell is kept where ``keep`` is true and its radius is positive; triangles with a
-    vertex in a dropped cell are dropped; unused vertices are removed.
+    vertex in a dropped cell are dropped; unused vertices are removed. On a full
+    circle, ``caps`` closes the top and bottom rows with a flat fan to the axis, so
+    the surface is closed where the cylinder cannot see (the crown, the skull base).
     """
     rows, cols = radius.shape
     ok = radius > 0 if keep is None else keep & (radius > 0)
@@ -306,10 +314,21 @@ def grid_mesh(radius: np.ndarray, frame: CylinderFrame,
     # theta x z points outward, so (r,c) (r,c+1) (r+1,c) and (r,c+1) (r+1,c+1) (r+1,c)
     tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
                            np.stack([b, d, c], -1).reshape(-1, 3)])
-    flat_ok = ok.ravel()
-    tris = tris[flat_ok[tris].all(axis=1)]
     pts = frame.points(radius.astype(np.float64)).reshape(-1, 3)
-    used = np.zeros(rows * cols, bool)
+    flat_ok = ok.ravel()
+    if caps and frame.full_circle:
+        z = frame.heights()
+        centres = np.array([[*frame.center, z[0]], [*frame.center, z[-1]]])
+        bottom, top = rows * cols, rows * cols + 1
+        ring_b, ring_t = idx[0], idx[-1]
+        fans = np.concatenate([
+            np.stack([np.full(cols, bottom), np.roll(ring_b, -1), ring_b], -1),  # faces down
+            np.stack([np.full(cols, top), ring_t, np.roll(ring_t, -1)], -1)])  # faces up
+        tris = np.concatenate([tris, fans])
+        pts = np.concatenate([pts, centres])
+        flat_ok = np.concatenate([flat_ok, [True, True]])
+    tris = tris[flat_ok[tris].all(axis=1)]
+    used = np.zeros(len(pts), bool)
     used[tris.ravel()] = True
     new_index = np.cumsum(used) - 1
     return pts[used].astype(np.float32), new_index[tris].astype(np.int32)

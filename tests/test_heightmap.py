@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import core
+from conftest import SHARED_DATA, core
 
 
 @pytest.fixture(scope="module")
@@ -57,16 +57,23 @@ def test_closed_exo_surface_over_the_holes(skull, phantom):
         filled = fill(radius, bad, frame.full_circle)
         assert (filled > 0).all()
         pts, tris = hm.grid_mesh(filled, frame)
-        # closed around theta: every edge has two triangles except along the top and bottom rows
+        # closed: every edge has two triangles (the seam is welded, the ends are capped)
         e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(e, axis=0, return_counts=True)
+        assert (counts == 2).all()
+        assert len(pts) - len(counts) + len(tris) == 2  # a sphere's Euler characteristic
+        open_pts, open_tris = hm.grid_mesh(filled, frame, caps=False)
+        e = np.sort(np.concatenate([open_tris[:, [0, 1]], open_tris[:, [1, 2]],
+                                    open_tris[:, [2, 0]]]), axis=1)
         _, counts = np.unique(e, axis=0, return_counts=True)
         assert (counts == 1).sum() == 2 * frame.shape[1]
         # outward and not degenerate
         p0, p1, p2 = (pts[tris[:, i]].astype(np.float64) for i in range(3))
         n = np.cross(p1 - p0, p2 - p0)
         assert (np.linalg.norm(n, axis=1) > 0).all()
-        radial = (p0 + p1 + p2)[:, :2] / 3 - frame.center
-        assert (np.einsum("ij,ij->i", n[:, :2], radial) > 0).mean() > 0.99
+        centre = np.array([*frame.center, np.mean(frame.z_range)])
+        outward = np.einsum("ij,ij->i", n, (p0 + p1 + p2) / 3 - centre)
+        assert (outward > 0).mean() > 0.99
 
 
 def test_exo_surface_accuracy_on_the_phantom(skull, phantom):
@@ -92,3 +99,41 @@ def test_exo_surface_accuracy_on_the_phantom(skull, phantom):
     bi_err, mean_err = np.median(outer(bi)), np.median(outer(mean))
     print(f"in the holes: biharmonic {bi_err * 1000:.2f} mm, badness {mean_err * 1000:.2f} mm")
     assert bi_err < input_error + 0.0005
+
+
+SKULL_OBJ = SHARED_DATA / "skull-yahoojapan" / "skull_low_resolution.obj"
+
+
+def read_obj(path):
+    v, f = [], []
+    with open(path) as fh:
+        for line in fh:
+            if line.startswith("v "):
+                v.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("f "):
+                f.append([int(x.split("/")[0]) - 1 for x in line.split()[1:4]])
+    v = np.array(v)
+    # y up, face toward +z, 1/15 of real size: to LPS metres, face toward -Y
+    return np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1) * 0.015, np.array(f, np.int32)
+
+
+@pytest.mark.skipif(not SKULL_OBJ.exists(), reason=f"the real skull mesh is not at {SKULL_OBJ}")
+def test_real_skull_closes_over_orbits_and_nose():
+    v, f = read_obj(SKULL_OBJ)
+    hm = core.heightmap
+    frame = hm.frame_for(v, 256, 256, hm.least_shadowed_center(v, f))
+    radius = hm.radial_map(v, f, frame)
+    bad = hm.suggest_bad_cells(radius, frame)
+    # the face's upper half (orbits, nasal aperture) in front: theta within 40 degrees of -Y
+    z = frame.heights()
+    t = np.degrees(frame.thetas())
+    front = (t < 40) | (t > 320)
+    upper_face = (z > np.percentile(v[:, 2], 35)) & (z < np.percentile(v[:, 2], 75))
+    assert bad[np.ix_(upper_face, front)].mean() > 0.1
+    for fill in (hm.fill_by_badness, hm.fill_biharmonic):
+        filled = fill(radius, bad, True)
+        assert (filled > 0).all()
+        pts, tris = hm.grid_mesh(filled, frame)
+        e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(e, axis=0, return_counts=True)
+        assert (counts == 2).all()

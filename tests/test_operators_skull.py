@@ -79,7 +79,7 @@ def test_exo_surface_closed_and_rebuilt_in_place(skull_scene, fill):
     assert bpy.ops.facetissue.build_exo_surface(fill=fill) == {'FINISHED'}
     s = bpy.context.scene.facetissue
     obj = s.exo_surface
-    assert len(obj.data.polygons) == 2 * 128 * 95  # every cell filled, closed around theta
+    assert len(obj.data.polygons) == 2 * 128 * 95 + 2 * 128  # every cell filled, and capped
     n_objects, n_meshes = len(bpy.data.objects), len(bpy.data.meshes)
     assert bpy.ops.facetissue.build_exo_surface(fill=fill) == {'FINISHED'}
     assert (len(bpy.data.objects), len(bpy.data.meshes)) == (n_objects, n_meshes)
