@@ -1,11 +1,20 @@
 """Scene settings (``scene.facetissue``): the pipeline's objects and the artist's choices."""
 
 import bpy
-from bpy.props import FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 
 def _is_mesh(_self, obj):
     return obj.type == 'MESH'
+
+
+def _paint_mask_changed(self, _context):
+    from .skull_surface import MASK_MATERIAL, show_mask_for_painting
+
+    mat = bpy.data.materials.get(MASK_MATERIAL)
+    image = self.bad_mask if self.paint_mask == 'BAD' else self.use_mask
+    if mat is not None and image is not None:
+        show_mask_for_painting(mat, image)
 
 
 class FaceTissueSettings(bpy.types.PropertyGroup):
@@ -45,6 +54,11 @@ class FaceTissueSettings(bpy.types.PropertyGroup):
     bad_mask: PointerProperty(
         name="Bad Mask", type=bpy.types.Image,
         description="Black cells are rejected and recomputed from their neighbours")
+    paint_mask: EnumProperty(
+        name="Paint", default='BAD', update=_paint_mask_changed,
+        items=[('BAD', "Bad Mask", "Paint black where the skull's value is to be recomputed"),
+               ('USE', "Use Mask", "Paint black where cells are to be left out")],
+        description="The mask the skull's texture-paint slot paints into")
     exo_surface: PointerProperty(
         name="Exo-surface", type=bpy.types.Object, poll=_is_mesh,
         description="The closed, smooth outer skull surface (the wall surface)")

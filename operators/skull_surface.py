@@ -178,6 +178,21 @@ def cylinder_uvs(obj, frame: hm.CylinderFrame):
     me.uv_layers.active = uv
 
 
+def show_mask_for_painting(mat, image):
+    """Make ``image`` the material's active texture-paint slot and what the skull shows."""
+    nt = mat.node_tree
+    tex = next((n for n in nt.nodes if n.type == 'TEX_IMAGE' and n.image == image), None)
+    if tex is None:
+        return
+    nt.nodes.active = tex
+    bsdf = next((n for n in nt.nodes if n.type == 'BSDF_PRINCIPLED'), None)
+    if bsdf is not None:
+        nt.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    images = list(getattr(mat, "texture_paint_images", []))
+    if image in images:
+        mat.paint_active_slot = images.index(image)
+
+
 def mask_material(obj, use_img, bad_img):
     mat = bpy.data.materials.get(MASK_MATERIAL) or bpy.data.materials.new(MASK_MATERIAL)
     if mat.node_tree is None:  # Blender 5.0 makes every material with nodes
@@ -198,6 +213,7 @@ def mask_material(obj, use_img, bad_img):
         nodes.append(tex)
     if bsdf is not None:
         nt.links.new(nodes[0].outputs["Color"], bsdf.inputs["Base Color"])
+    nt.nodes.active = nodes[0]
     if MASK_MATERIAL not in obj.data.materials:
         obj.data.materials.append(mat)
     obj.active_material_index = list(obj.data.materials).index(mat)
@@ -217,7 +233,8 @@ def make_masks(context):
         masks.append(m)
     s.use_mask, s.bad_mask = masks
     cylinder_uvs(obj, frame)
-    mask_material(obj, s.use_mask, s.bad_mask)
+    mat = mask_material(obj, s.use_mask, s.bad_mask)
+    show_mask_for_painting(mat, s.bad_mask if s.paint_mask == 'BAD' else s.use_mask)
     return w, h
 
 

@@ -28,6 +28,7 @@ class FACETISSUE_PT_skull(bpy.types.Panel):
         col.operator("facetissue.suggest_bad_mask", icon='SHADERFX')
         layout.prop(s, "use_mask")
         layout.prop(s, "bad_mask")
+        layout.prop(s, "paint_mask", expand=True)
         row = layout.row(align=True)
         row.enabled = s.height_map is not None
         row.operator("facetissue.build_exo_surface", text="Build (Badness)").fill = 'BADNESS'

@@ -65,6 +65,10 @@ def test_masks_painting_setup_and_suggestion(skull_scene):
     mat = skull.active_material
     assert {n.image for n in mat.node_tree.nodes if n.type == 'TEX_IMAGE'} == {s.use_mask,
                                                                                s.bad_mask}
+    active = mat.node_tree.nodes.active
+    assert active.type == 'TEX_IMAGE' and active.image == s.bad_mask  # paints the bad mask
+    s.paint_mask = 'USE'
+    assert mat.node_tree.nodes.active.image == s.use_mask
     assert bpy.ops.facetissue.suggest_bad_mask() == {'FINISHED'}
     hm = pixels(s.height_map)[:, :, 0]
     bad = pixels(s.bad_mask)[:, :, 0] < 0.5
