@@ -22,17 +22,6 @@ sys.path.insert(0, str(ROOT / "tools"))
 SKULL = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
 
 
-def read_obj(path):
-    v, f = [], []
-    with open(path) as fh:
-        for line in fh:
-            if line.startswith("v "):
-                v.append([float(x) for x in line.split()[1:4]])
-            elif line.startswith("f "):
-                f.append([int(x.split("/")[0]) - 1 for x in line.split()[1:4]])
-    return np.array(v), np.array(f, np.int32)
-
-
 def main():
     from devext import core, load_extension
 
@@ -47,9 +36,9 @@ def main():
 
     surfaces = core(ext, "surfaces")
     if SKULL.exists():
-        v, f = read_obj(SKULL)
-        # y up, face toward +z, about 1/15 of real size: to LPS metres (face toward -Y)
-        v = np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1) * 15.0 / 1000.0
+        obj = core(ext, "obj")
+        v, f = obj.read_obj(str(SKULL))
+        v = obj.y_up_to_lps(v, 0.015)  # about 1/15 of real size, in millimetres
         name = "skull-yahoojapan"
     else:
         run = core(ext, "progress").run

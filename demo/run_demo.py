@@ -132,25 +132,17 @@ def exo_surface_step(bpy, skin, bone, camera, fill: str):
 SKULL_OBJ = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
 
 
-def real_skull_step(bpy, fill: str):
+def real_skull_step(bpy, ext, fill: str):
     """The real skull mesh (CC BY 3.0, YahooJAPAN) through step 2, rendered before and after."""
-    import numpy as np
-
     if not SKULL_OBJ.exists():
         print(f"demo: {SKULL_OBJ} not there, the real skull's exo-surface is skipped")
         return
     bpy.ops.wm.read_homefile(use_empty=True)
-    v, f = [], []
-    with open(SKULL_OBJ) as fh:
-        for line in fh:
-            if line.startswith("v "):
-                v.append([float(x) for x in line.split()[1:4]])
-            elif line.startswith("f "):
-                f.append([int(x.split("/")[0]) - 1 for x in line.split()[1:4]])
-    v = np.array(v)
-    v = np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1) * 0.015  # y up, 1/15 size: LPS metres
+    obj = core(ext, "obj")
+    v, f = obj.read_obj(str(SKULL_OBJ))
+    v = obj.y_up_to_lps(v, 0.015)  # about 1/15 of real size, in millimetres
     me = bpy.data.meshes.new("Skull")
-    me.from_pydata(v.tolist(), [], f)
+    me.from_pydata(v.tolist(), [], f.tolist())
     skull = bpy.data.objects.new("Skull", me)
     bpy.context.scene.collection.objects.link(skull)
     s = bpy.context.scene.facetissue
@@ -219,7 +211,7 @@ def main():
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     print(f"demo: saved {blend} (bone {len(bone.data.polygons):,}, skin "
           f"{len(skin.data.polygons):,} triangles)")
-    real_skull_step(bpy, args.fill)
+    real_skull_step(bpy, ext, args.fill)
     ext.unregister()
 
 

@@ -104,22 +104,14 @@ def test_exo_surface_accuracy_on_the_phantom(skull, phantom):
 SKULL_OBJ = SHARED_DATA / "skull-yahoojapan" / "skull_low_resolution.obj"
 
 
-def read_obj(path):
-    v, f = [], []
-    with open(path) as fh:
-        for line in fh:
-            if line.startswith("v "):
-                v.append([float(x) for x in line.split()[1:4]])
-            elif line.startswith("f "):
-                f.append([int(x.split("/")[0]) - 1 for x in line.split()[1:4]])
-    v = np.array(v)
-    # y up, face toward +z, 1/15 of real size: to LPS metres, face toward -Y
-    return np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1) * 0.015, np.array(f, np.int32)
+def read_skull():
+    v, f = core.obj.read_obj(str(SKULL_OBJ))
+    return core.obj.y_up_to_lps(v, 0.015), f  # 1/15 of real size, in millimetres
 
 
 @pytest.mark.skipif(not SKULL_OBJ.exists(), reason=f"the real skull mesh is not at {SKULL_OBJ}")
 def test_real_skull_closes_over_orbits_and_nose():
-    v, f = read_obj(SKULL_OBJ)
+    v, f = read_skull()
     hm = core.heightmap
     frame = hm.frame_for(v, 256, 256, hm.least_shadowed_center(v, f))
     radius = hm.radial_map(v, f, frame)
