@@ -66,13 +66,39 @@ def theta_of(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.mod(np.arctan2(x, -y), TWO_PI)
 
 
+def skull_heights(vertices: np.ndarray, step: float = 0.005) -> tuple[float, float]:
+    """The heights of the skull: the whole mesh, or down to the neck when the bone goes on
+    into shoulders (a CT of head and chest: the cervical spine is narrow, the shoulders
+    wide again). The neck is where the bone's width first falls below NECK_FRACTION of
+    the widest above it, with bone as wide as the skull somewhere below."""
+    z = vertices[:, 2]
+    z0, z1 = float(z.min()), float(z.max())
+    edges = np.arange(z1, z0 - step, -step)  # top down
+    widths = []
+    for hi in edges:
+        sel = (z <= hi) & (z > hi - step)
+        widths.append(float(np.hypot(*np.ptp(vertices[sel, :2], axis=0))) if sel.sum() > 2
+                      else 0.0)
+    widths = np.array(widths)
+    widest = np.maximum.accumulate(widths)
+    narrow = np.flatnonzero((widths < NECK_FRACTION * widest) & (widest > 0))
+    for k in narrow:
+        if k > 0 and (widths[k:] > 0.8 * widest[k]).any():
+            return float(edges[k]), z1
+    return z0, z1
+
+
+NECK_FRACTION = 0.45
+
+
 def frame_for(vertices: np.ndarray, resolution_theta: int, resolution_height: int,
-              center: tuple[float, float] | None = None) -> CylinderFrame:
-    """A full-circle frame spanning the mesh's height, around ``center`` or the best one."""
+              center: tuple[float, float] | None = None,
+              heights: tuple[float, float] | None = None) -> CylinderFrame:
+    """A full-circle frame spanning ``heights`` (the mesh's by default), around ``center``."""
     if resolution_theta < 8 or resolution_height < 2:
         raise FaceTissueError(f"a height map needs at least 8 x 2 cells, not "
                               f"{resolution_theta} x {resolution_height}")
-    z0, z1 = float(vertices[:, 2].min()), float(vertices[:, 2].max())
+    z0, z1 = heights or (float(vertices[:, 2].min()), float(vertices[:, 2].max()))
     if z1 <= z0:
         raise FaceTissueError("the skull mesh is flat: it has no height to map")
     if center is None:
@@ -85,7 +111,8 @@ def frame_for(vertices: np.ndarray, resolution_theta: int, resolution_height: in
 
 
 def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 5,
-                          reach: float = 0.15, cells: int = 40) -> tuple[float, float]:
+                          reach: float = 0.15, cells: int = 40,
+                          heights: tuple[float, float] | None = None) -> tuple[float, float]:
     """The axis position near the middle from which the skull is seen least obliquely.
 
     Where rays from outside meet the surface at a grazing angle, the height map
@@ -94,14 +121,18 @@ def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 
     a coarse map's mean slope |grad r| (r d theta and dz) over the cells it hits,
     which is 0 for a circle around its centre.
     """
-    segments = contours(vertices, faces, frame_for(vertices, cells, cells, (0.0, 0.0)))
-    lo, hi = vertices[:, :2].min(axis=0), vertices[:, :2].max(axis=0)
+    segments = contours(vertices, faces, frame_for(vertices, cells, cells, (0.0, 0.0), heights))
+    if heights is not None:
+        inside = (vertices[:, 2] >= heights[0]) & (vertices[:, 2] <= heights[1])
+        lo, hi = vertices[inside, :2].min(axis=0), vertices[inside, :2].max(axis=0)
+    else:
+        lo, hi = vertices[:, :2].min(axis=0), vertices[:, :2].max(axis=0)
     mid, half = (lo + hi) / 2, (hi - lo) / 2
     best, best_score = (float(mid[0]), float(mid[1])), np.inf
     for fx in np.linspace(-reach, reach, steps):
         for fy in np.linspace(-reach, reach, steps):
             center = (float(mid[0] + fx * half[0]), float(mid[1] + fy * half[1]))
-            frame = frame_for(vertices, cells, cells, center)
+            frame = frame_for(vertices, cells, cells, center, heights)
             r = radial_map(vertices, faces, frame, segments).astype(np.float64)
             hit = r > 0
             slope_t = np.abs(np.roll(r, -1, axis=1) - r) / (np.maximum(r, 1e-9) * frame.d_theta)

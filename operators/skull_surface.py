@@ -112,12 +112,14 @@ class FACETISSUE_OT_height_map(bpy.types.Operator):
             if limit is not None and cells * 64 > limit:
                 raise FaceTissueError(f"a {self.resolution_theta} x {self.resolution_height} "
                                       "height map would not fit in memory: lower the resolution")
+            heights = hm.skull_heights(v)  # a head-and-chest scan: the skull only
             if self.center == 'CURSOR':
                 c = context.scene.cursor.location
                 center = (float(c.x), float(c.y))
             else:
-                center = hm.least_shadowed_center(v, f)
-            frame = hm.frame_for(v, self.resolution_theta, self.resolution_height, center)
+                center = hm.least_shadowed_center(v, f, heights=heights)
+            frame = hm.frame_for(v, self.resolution_theta, self.resolution_height, center,
+                                 heights)
             radius = hm.radial_map(v, f, frame)
             mid = radius[radius.shape[0] // 3:2 * radius.shape[0] // 3]
             if (mid > 0).mean() < 0.5:

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA, core
+from conftest import SHARED_DATA, SIEMENS_DICOM, core
 
 
 @pytest.fixture(scope="module")
@@ -129,3 +129,28 @@ def test_real_skull_closes_over_orbits_and_nose():
         e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
         _, counts = np.unique(e, axis=0, return_counts=True)
         assert (counts == 2).all()
+
+
+@pytest.mark.skipif(not SIEMENS_DICOM.is_dir(),
+                    reason=f"the Siemens phantom series is not at {SIEMENS_DICOM}")
+def test_siemens_bone_maps_the_skull_and_closes_it():
+    """Head and chest: the map stops at the neck, and the exo-surface closes over the face."""
+    r = core.progress.run(core.ct_import.import_ct(str(SIEMENS_DICOM), target_faces=50000))
+    v, f = r.bone.vertices.astype(np.float64), r.bone.faces
+    hm = core.heightmap
+    heights = hm.skull_heights(v)
+    assert heights[0] > v[:, 2].min() + 0.1  # the shoulders and ribs are left below
+    frame = hm.frame_for(v, 256, 256, hm.least_shadowed_center(v, f, heights=heights), heights)
+    radius = hm.radial_map(v, f, frame)
+    bad = hm.suggest_bad_cells(radius, frame)
+    t = np.degrees(frame.thetas())
+    z = frame.heights()
+    front = (t < 40) | (t > 320)
+    face = (z > heights[0] + 0.3 * (heights[1] - heights[0])) & (
+        z < heights[0] + 0.7 * (heights[1] - heights[0]))
+    assert bad[np.ix_(face, front)].mean() > 0.1  # orbits and nasal aperture marked
+    filled = hm.fill_biharmonic(radius, bad, True)
+    pts, tris = hm.grid_mesh(filled, frame)
+    e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    assert (filled > 0).all() and (counts == 2).all()
