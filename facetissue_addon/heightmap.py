@@ -73,13 +73,16 @@ def skull_heights(vertices: np.ndarray, step: float = 0.005) -> tuple[float, flo
     the widest above it, with bone as wide as the skull somewhere below."""
     z = vertices[:, 2]
     z0, z1 = float(z.min()), float(z.max())
-    edges = np.arange(z1, z0 - step, -step)  # top down
-    widths = []
-    for hi in edges:
-        sel = (z <= hi) & (z > hi - step)
-        widths.append(float(np.hypot(*np.ptp(vertices[sel, :2], axis=0))) if sel.sum() > 2
-                      else 0.0)
-    widths = np.array(widths)
+    n_bins = int((z1 - z0) // step) + 1
+    edges = z1 - step * np.arange(n_bins)  # top down: bin k holds edges[k] - step < z <= edges[k]
+    k = np.minimum(((z1 - z) // step).astype(np.int64), n_bins - 1)
+    order = np.argsort(k, kind="stable")
+    k, xy = k[order], vertices[order, :2]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    counts = np.diff(np.r_[starts, len(k)])
+    span = np.maximum.reduceat(xy, starts, axis=0) - np.minimum.reduceat(xy, starts, axis=0)
+    widths = np.zeros(n_bins)
+    widths[k[starts]] = np.where(counts > 2, np.hypot(span[:, 0], span[:, 1]), 0.0)
     widest = np.maximum.accumulate(widths)
     narrow = np.flatnonzero((widths < NECK_FRACTION * widest) & (widest > 0))
     for k in narrow:
@@ -111,7 +114,7 @@ def frame_for(vertices: np.ndarray, resolution_theta: int, resolution_height: in
 
 
 def least_shadowed_center(vertices: np.ndarray, faces: np.ndarray, steps: int = 5,
-                          reach: float = 0.15, cells: int = 40,
+                          reach: float = 0.15, cells: int = 32,
                           heights: tuple[float, float] | None = None) -> tuple[float, float]:
     """The axis position near the middle from which the skull is seen least obliquely.
 
