@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import import_ct, properties, skull_surface
+from . import handlers, import_ct, properties, skull_surface
 
 _modules = (properties, import_ct, skull_surface)
 classes = tuple(c for m in _modules for c in m.classes)
@@ -12,9 +12,11 @@ def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     properties.register()
+    handlers.register()
 
 
 def unregister():
+    handlers.unregister()
     properties.unregister()
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

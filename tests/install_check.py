@@ -66,6 +66,8 @@ def main(zip_path, nrrd_path):
     assert module not in bpy.context.preferences.addons
     assert not hasattr(bpy.types.Scene, "facetissue"), "scene settings left after disable"
     assert "FACETISSUE_OT_import_ct" not in dir(bpy.types), "operator left after disable"
+    assert not [h for h in bpy.app.handlers.save_pre if "facetissue" in h.__module__], \
+        "save handler left after disable"
     repo_dir = bpy.utils.user_resource('EXTENSIONS', path="user_default")
     assert os.path.isdir(os.path.join(repo_dir, "facetissue"))
     repos = bpy.context.preferences.extensions.repos

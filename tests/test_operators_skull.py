@@ -155,3 +155,22 @@ def test_bad_input_leaves_the_scene_as_it_was(skull_scene):
     bpy.ops.facetissue.new_masks()
     bpy.ops.facetissue.height_map(resolution_theta=128, resolution_height=32)
     refused("make new masks", bpy.ops.facetissue.build_exo_surface)
+
+
+def test_painted_masks_and_pointers_survive_save_and_reload(skull_scene, tmp_path):
+    bpy = skull_scene
+    bpy.ops.facetissue.height_map(resolution_theta=64, resolution_height=32)
+    bpy.ops.facetissue.new_masks()
+    bpy.ops.facetissue.build_exo_surface()
+    s = bpy.context.scene.facetissue
+    painted = np.ones((32, 64), np.float32)
+    painted[10:20, 5:15] = 0.0
+    set_pixels(s.bad_mask, painted)  # as a brush stroke leaves it: dirty, not repacked
+    path = str(tmp_path / "masks.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    s = bpy.context.scene.facetissue
+    assert s.height_map and s.use_mask and s.bad_mask and s.exo_surface and s.skull
+    np.testing.assert_array_equal(pixels(s.bad_mask)[:, :, 0] < 0.5, painted < 0.5)
+    assert tuple(s.height_map["ft_theta_range"]) == pytest.approx((0.0, 2 * np.pi))
+    assert (pixels(s.height_map)[:, :, 0] > 0).any()
