@@ -6,12 +6,12 @@ from bpy.app.handlers import persistent
 
 @persistent
 def repack_painted_images(*_args):
-    """Generated images keep their pixels in the .blend only packed; a painted one is
-    dirty and its packed copy stale, so pack it again before the file is written."""
+    """Generated images keep their pixels in the .blend only packed, and a painted one is
+    dirty, its packed copy stale: pack the height map and the masks as the file is written."""
     for scene in bpy.data.scenes:
         s = scene.facetissue
         for img in (s.height_map, s.use_mask, s.bad_mask):
-            if img is not None and img.packed_file is not None and img.is_dirty:
+            if img is not None and (img.packed_file is None or img.is_dirty):
                 img.pack()
 
 

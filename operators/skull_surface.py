@@ -60,8 +60,7 @@ def write_pixels(image, grey: np.ndarray):
     px[:, :, :3] = grey[:, :, None]
     px[:, :, 3] = 1.0
     image.pixels.foreach_set(px.ravel())
-    image.update()
-    image.pack()  # generated images keep their pixels in the .blend only when packed
+    image.update()  # packed into the .blend when it is saved (handlers.py)
 
 
 def new_image(name: str, width: int, height: int, float_buffer: bool):
