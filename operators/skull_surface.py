@@ -217,7 +217,12 @@ def mask_material(obj, use_img, bad_img):
     nt.nodes.active = nodes[0]
     if MASK_MATERIAL not in obj.data.materials:
         obj.data.materials.append(mat)
-    obj.active_material_index = list(obj.data.materials).index(mat)
+    index = list(obj.data.materials).index(mat)
+    obj.active_material_index = index
+    # Texture paint paints through the material of each face: all of them use the masks.
+    obj.data.polygons.foreach_set("material_index",
+                                  np.full(len(obj.data.polygons), index, np.int32))
+    obj.data.update()
     return mat
 
 

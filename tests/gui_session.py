@@ -217,10 +217,9 @@ def paint_step():
         check(mat is not None and mat.node_tree.nodes.active.image == s.bad_mask,
               "the skull's paint slot is the bad mask")
         check(slot.mode == 'MATERIAL', "texture paint paints the material's slot")
-        # Known gap (issue 3, open): under Debian's Blender 4.3 with llvmpipe the mask shows
-        # magenta in the viewport and a simulated stroke paints nothing; reported, not checked.
         black = int((np.array(s.bad_mask.pixels[:])[0::4] < 0.5).sum())
         print(f"GUI-NOTE a simulated stroke changed {black - state['white']} mask cells")
+        check(black > state["white"] + 50, "a brush stroke on the skull paints the bad mask")
         finish(1 if failures else 0)
     return 0.2
 
