@@ -7,7 +7,7 @@ The skull: the real skull mesh from ../shared/data/skull-yahoojapan when present
 is a bare Python loop of mathutils BVHTree.ray_cast over the same rays (one per
 cell, from outside toward the axis); ours slices the mesh and rasterises each
 contour segment into the columns it crosses (numpy). The goal: the whole operator
-within 1.5x of the faster of the two.
+within 1.5x of the faster of the two. Each time is the best of three runs.
 """
 
 import argparse
@@ -55,36 +55,43 @@ def main():
     bpy.context.scene.collection.objects.link(obj)
     bpy.context.scene.facetissue.skull = obj
 
-    t = time.perf_counter()
-    assert bpy.ops.facetissue.height_map(resolution_theta=args.cells,
-                                         resolution_height=args.cells) == {'FINISHED'}
-    op_time = time.perf_counter() - t
+    def best_of(fn, repeats=3):
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    op_time = best_of(lambda: bpy.ops.facetissue.height_map(
+        resolution_theta=args.cells, resolution_height=args.cells))
     img = bpy.context.scene.facetissue.height_map
     frame_mod = core(ext, "heightmap")
     c = tuple(img["ft_center"])
     frame = frame_mod.frame_for(v, args.cells, args.cells, c)
 
-    t = time.perf_counter()
-    frame_mod.radial_map(v, f, frame)
-    sliced = time.perf_counter() - t
+    sliced = best_of(lambda: frame_mod.radial_map(v, f, frame))
 
     tree = BVHTree.FromPolygons(v.tolist(), f.tolist())
     far = float(np.abs(v[:, :2] - c).max()) * 2
     thetas = frame.thetas()
     dirs = [Vector((np.sin(a), -np.cos(a), 0.0)) for a in thetas]
-    t = time.perf_counter()
     ray_cast = tree.ray_cast
-    hits = 0
-    for z in frame.heights():
-        axis = Vector((c[0], c[1], z))
-        for d in dirs:
-            if ray_cast(axis + d * far, -d, far)[0] is not None:
-                hits += 1
-    loop = time.perf_counter() - t
+    hits = [0]
+
+    def loop_all():
+        hits[0] = 0
+        for z in frame.heights():
+            axis = Vector((c[0], c[1], z))
+            for d in dirs:
+                if ray_cast(axis + d * far, -d, far)[0] is not None:
+                    hits[0] += 1
+
+    loop = best_of(loop_all)
     floor = min(loop, sliced)
     print(f"  operator (centre search, map, image)   {op_time:6.2f} s")
     print(f"  sliced map alone                       {sliced:6.2f} s")
-    print(f"  bare BVHTree.ray_cast loop, same rays  {loop:6.2f} s ({hits:,} hits)")
+    print(f"  bare BVHTree.ray_cast loop, same rays  {loop:6.2f} s ({hits[0]:,} hits)")
     print(f"  ratio operator / faster of the two     {op_time / floor:.2f}  (goal <= 1.5)")
     print(f"  ratio sliced map / ray-cast loop       {sliced / loop:.2f}")
 
