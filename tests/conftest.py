@@ -11,7 +11,6 @@ import importlib
 import os
 import pathlib
 import sys
-import tempfile
 
 import pytest
 
@@ -24,10 +23,10 @@ IN_REAL_BLENDER = os.environ.get("FACETISSUE_INSTALLED_MODULE", "") != ""
 def _extension_module():
     if IN_REAL_BLENDER:
         return importlib.import_module(os.environ["FACETISSUE_INSTALLED_MODULE"])
-    link_dir = pathlib.Path(tempfile.mkdtemp(prefix="facetissue-src-"))
-    (link_dir / "facetissue").symlink_to(ROOT, target_is_directory=True)
-    sys.path.insert(0, str(link_dir))
-    return importlib.import_module("facetissue")
+    sys.path.insert(0, str(ROOT / "tools"))
+    from devext import load_extension
+
+    return load_extension(register=False)
 
 
 ft = _extension_module()
