@@ -1,0 +1,126 @@
+"""Registration from point pairs, and surface refinement (core)."""
+
+import numpy as np
+import pytest
+from conftest import core
+
+
+def rotation(axis, degrees):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.radians(degrees)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+
+
+def apply(m, p):
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def known_similarity():
+    m = np.eye(4)
+    m[:3, :3] = 1.37 * rotation((0.3, -1.0, 0.5), 40)
+    m[:3, 3] = (0.12, -0.31, 0.05)
+    return m
+
+
+@pytest.fixture
+def face_points():
+    return np.random.default_rng(0).normal(0, 0.05, (200, 3))
+
+
+def test_similarity_from_exact_pairs(face_points):
+    m = known_similarity()
+    fit = core.registration.fit_transform(face_points, apply(m, face_points), "SIMILARITY")
+    np.testing.assert_allclose(fit.matrix, m, rtol=1e-6, atol=1e-9)
+    assert fit.rms < 1e-9
+
+
+def test_rms_equals_the_noise_on_the_pairs(face_points):
+    rng = np.random.default_rng(1)
+    noise = rng.normal(size=face_points.shape)
+    noise *= 0.0005 / np.sqrt(np.mean(np.sum(noise ** 2, axis=1)))  # 0.5 mm RMS
+    m = known_similarity()
+    fit = core.registration.fit_transform(face_points, apply(m, face_points) + noise,
+                                          "SIMILARITY")
+    assert fit.rms == pytest.approx(0.0005, rel=0.05)
+    assert len(fit.residuals) == len(face_points)
+
+
+def test_rigid_never_scales_and_affine_recovers_a_shear(face_points):
+    m = known_similarity()
+    rigid = core.registration.fit_transform(face_points, apply(m, face_points), "RIGID")
+    r = rigid.matrix[:3, :3]
+    np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    shear = np.eye(4)
+    shear[:3, :3] = [[1.0, 0.3, 0.0], [0.0, 1.1, 0.0], [0.1, 0.0, 0.9]]
+    shear[:3, 3] = (0.01, 0.02, -0.03)
+    fit = core.registration.fit_transform(face_points, apply(shear, face_points), "AFFINE")
+    np.testing.assert_allclose(fit.matrix, shear, atol=1e-9)
+
+
+@pytest.mark.parametrize("case,match", [
+    ("two pairs", "at least 3 enabled pairs"),
+    ("affine three", "at least 4 enabled pairs"),
+    ("affine plane", "in one plane"),
+    ("collinear", "on one line"),
+    ("coincident", "share one"),
+    ("mirrored", "mirrored"),
+    ("bad mode", "unknown registration mode"),
+])
+def test_degenerate_pairs_are_refused(face_points, case, match):
+    p = face_points[:8].copy()
+    q = apply(known_similarity(), p)
+    mode = "SIMILARITY"
+    if case == "two pairs":
+        p, q = p[:2], q[:2]
+    elif case == "affine three":
+        p, q, mode = p[:3], q[:3], "AFFINE"
+    elif case == "affine plane":
+        p[:, 2] = 0.0
+        mode = "AFFINE"
+    elif case == "collinear":
+        p = np.outer(np.linspace(0, 1, 8), [1.0, 2.0, 3.0])
+    elif case == "coincident":
+        p[3] = p[1]
+    elif case == "mirrored":
+        q = q * [-1, 1, 1]
+    elif case == "bad mode":
+        mode = "PROJECTIVE"
+    with pytest.raises(core.errors.FaceTissueError, match=match):
+        core.registration.fit_transform(p, q, mode)
+
+
+def bumpy_surface(n, lo, hi, offset=0.0):
+    """A face-like height field: nose, brows and cheeks on a curved sheet (metres)."""
+    xs = np.linspace(lo, hi, n) + offset
+    x, y = np.meshgrid(xs, xs)
+    z = (-0.6 * (x ** 2 + y ** 2) + 0.02 * np.exp(-(x ** 2 + (y + 0.01) ** 2) / 0.0004)
+         + 0.008 * np.exp(-((np.abs(x) - 0.035) ** 2 + (y - 0.03) ** 2) / 0.0003)
+         + 0.006 * np.exp(-((np.abs(x) - 0.05) ** 2 + (y + 0.03) ** 2) / 0.0006))
+    v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([b, d, c], -1).reshape(-1, 3)])
+    return v, f.astype(np.int32)
+
+
+@pytest.mark.parametrize("mode", ["RIGID", "SIMILARITY"])
+def test_icp_from_5_degrees_and_5_mm_off(registered, mode):
+    """The face covers only part of the skin; ICP recovers the pose to under 0.3 mm."""
+    reg = core.registration
+    skin_v, skin_f = bumpy_surface(220, -0.11, 0.11)
+    face_v, _ = bumpy_surface(60, -0.06, 0.05, offset=0.0013)  # other samples, a part only
+    face_v = face_v[face_v[:, 1] < 0.03]  # and less of it: no forehead
+    start = np.eye(4)
+    start[:3, :3] = rotation((1.0, 0.6, 0.2), 5.0)
+    start[:3, 3] = np.array([3.0, -3.0, 2.0]) / np.sqrt(22.0) * 0.005  # 5 mm
+    result = reg.refine_icp(face_v, start, reg.bvh_nearest(skin_v, skin_f), mode=mode,
+                            iterations=60)
+    err = np.linalg.norm(apply(result.matrix, face_v) - face_v, axis=1)
+    rms = float(np.sqrt(np.mean(err ** 2)))
+    print(f"{mode}: rms to the true pose {rms * 1000:.3f} mm after {result.iterations} "
+          f"rounds; surface rms {result.rms_before * 1000:.2f} -> {result.rms_after * 1000:.3f} mm")
+    assert rms < 0.0003
+    assert result.rms_after < result.rms_before
