@@ -2,9 +2,9 @@
 
 import bpy
 
-from . import handlers, import_ct, properties, skull_surface
+from . import handlers, import_ct, properties, registration_ops, skull_surface
 
-_modules = (properties, import_ct, skull_surface)
+_modules = (properties, import_ct, skull_surface, registration_ops)
 classes = tuple(c for m in _modules for c in m.classes)
 
 

@@ -1,7 +1,16 @@
 """Scene settings (``scene.facetissue``): the pipeline's objects and the artist's choices."""
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    FloatVectorProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 
 def _is_mesh(_self, obj):
@@ -15,6 +24,23 @@ def _paint_mask_changed(self, _context):
     image = self.bad_mask if self.paint_mask == 'BAD' else self.use_mask
     if mat is not None and image is not None:
         show_mask_for_painting(mat, image)
+
+
+class FaceTissueLandmark(bpy.types.PropertyGroup):
+    """A pair of corresponding points: a face vertex and a CT skin vertex."""
+
+    enabled: BoolProperty(name="Use", default=True, description="Use this pair in the fit")
+    source_index: IntProperty(name="Face Vertex", default=-1,
+                              description="Index of the face mesh's vertex")
+    target_index: IntProperty(name="CT Skin Vertex", default=-1,
+                              description="Index of the CT skin mesh's vertex")
+    source_co: FloatVectorProperty(name="Face Point", size=3, subtype='XYZ',
+                                   description="The face vertex when picked (face coordinates)")
+    target_co: FloatVectorProperty(name="CT Point", size=3, subtype='XYZ',
+                                   description="The CT skin vertex when picked (world)")
+    residual: FloatProperty(name="Residual", default=-1.0, subtype='DISTANCE',
+                            description="Distance between the pair after the last fit "
+                                        "(-1: not fitted)")
 
 
 class FaceTissueSettings(bpy.types.PropertyGroup):
@@ -59,12 +85,27 @@ class FaceTissueSettings(bpy.types.PropertyGroup):
         items=[('BAD', "Bad Mask", "Paint black where the skull's value is to be recomputed"),
                ('USE', "Use Mask", "Paint black where cells are to be left out")],
         description="The mask the skull's texture-paint slot paints into")
+    # Step 3: registration
+    face: PointerProperty(
+        name="Face", type=bpy.types.Object, poll=_is_mesh,
+        description="The face mesh (from an optical scan) moved onto the CT skin")
+    landmarks: CollectionProperty(type=FaceTissueLandmark, name="Landmark Pairs")
+    landmarks_index: IntProperty(name="Active Pair", default=-1)
+    register_mode: EnumProperty(
+        name="Mode", default='SIMILARITY',
+        items=[('RIGID', "Rigid", "Rotation and translation"),
+               ('SIMILARITY', "Similarity", "Rotation, uniform scale and translation"),
+               ('AFFINE', "Affine", "Any affine transform")],
+        description="Degrees of freedom of the registration (and of its refinement)")
+    registration_report: StringProperty(name="Last Registration")
+    show_landmarks: BoolProperty(name="Show Pairs", default=True,
+                                 description="Draw the pairs in the viewport")
     exo_surface: PointerProperty(
         name="Exo-surface", type=bpy.types.Object, poll=_is_mesh,
         description="The closed, smooth outer skull surface (the wall surface)")
 
 
-classes = (FaceTissueSettings,)
+classes = (FaceTissueLandmark, FaceTissueSettings)
 
 
 def register():

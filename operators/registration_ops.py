@@ -1,0 +1,212 @@
+"""Step 3, registration: landmark pairs, the closed-form fit, surface refinement."""
+
+import bpy
+import numpy as np
+from bpy.props import EnumProperty, IntProperty
+from mathutils import Matrix
+
+from ..facetissue_addon import registration as reg
+from ..facetissue_addon.errors import FaceTissueError
+from .mesh_data import mesh_triangles, mesh_vertices
+
+MODE_ITEMS = [
+    ('RIGID', "Rigid", "Rotation and translation"),
+    ('SIMILARITY', "Similarity", "Rotation, uniform scale and translation"),
+    ('AFFINE', "Affine", "Any 4x4 affine transform (needs 4 pairs not in one plane)"),
+]
+
+
+def face_and_skin(context):
+    s = context.scene.facetissue
+    if s.face is None or s.face.type != 'MESH':
+        raise FaceTissueError("no face mesh set: pick the face in the Registration panel")
+    if s.ct_skin is None or s.ct_skin.type != 'MESH':
+        raise FaceTissueError("no CT skin set: import a CT or pick the skin mesh")
+    if s.face == s.ct_skin:
+        raise FaceTissueError("the face and the CT skin are the same object")
+    return s.face, s.ct_skin
+
+
+def _selected_vertex(obj) -> int:
+    if obj.mode == 'EDIT':
+        obj.update_from_editmode()
+    me = obj.data
+    sel = np.zeros(len(me.vertices), bool)
+    me.vertices.foreach_get("select", sel)
+    idx = np.flatnonzero(sel)
+    if len(idx) != 1:
+        raise FaceTissueError(f"{obj.name}: select exactly one vertex (in Edit Mode), "
+                              f"{len(idx)} are selected")
+    return int(idx[0])
+
+
+def _world(obj, local: np.ndarray) -> np.ndarray:
+    m = np.array(obj.matrix_world)
+    return local @ m[:3, :3].T + m[:3, 3]
+
+
+def pair_points(context):
+    """Enabled pairs as (face local points, CT world points, their list indices)."""
+    face, skin = face_and_skin(context)
+    fv = mesh_vertices(face.data).astype(np.float64)
+    sv = _world(skin, mesh_vertices(skin.data).astype(np.float64))
+    src, dst, rows = [], [], []
+    for k, lm in enumerate(context.scene.facetissue.landmarks):
+        if not lm.enabled:
+            continue
+        if not (0 <= lm.source_index < len(fv)):
+            raise FaceTissueError(f"pair {k + 1}: face vertex {lm.source_index} no longer "
+                                  f"exists ({face.name} has {len(fv)})")
+        if not (0 <= lm.target_index < len(sv)):
+            raise FaceTissueError(f"pair {k + 1}: CT skin vertex {lm.target_index} no longer "
+                                  f"exists ({skin.name} has {len(sv)})")
+        src.append(fv[lm.source_index])
+        dst.append(sv[lm.target_index])
+        rows.append(k)
+    return np.array(src).reshape(-1, 3), np.array(dst).reshape(-1, 3), rows
+
+
+class FACETISSUE_OT_landmark_add(bpy.types.Operator):
+    """Add a pair: the selected face vertex and the selected CT skin vertex (both in Edit
+    Mode at once), or the given vertex indices"""
+
+    bl_idname = "facetissue.landmark_add"
+    bl_label = "Add Landmark Pair"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    source_index: IntProperty(name="Face Vertex", default=-1, min=-1,
+                              description="Vertex of the face (-1: the selected one)")
+    target_index: IntProperty(name="CT Skin Vertex", default=-1, min=-1,
+                              description="Vertex of the CT skin (-1: the selected one)")
+
+    def execute(self, context):
+        s = context.scene.facetissue
+        try:
+            face, skin = face_and_skin(context)
+            i = self.source_index if self.source_index >= 0 else _selected_vertex(face)
+            j = self.target_index if self.target_index >= 0 else _selected_vertex(skin)
+            for obj, k in ((face, i), (skin, j)):
+                if k >= len(obj.data.vertices):
+                    raise FaceTissueError(f"{obj.name} has no vertex {k} "
+                                          f"({len(obj.data.vertices)} vertices)")
+        except FaceTissueError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        lm = s.landmarks.add()
+        lm.source_index, lm.target_index = i, j
+        lm.source_co = face.data.vertices[i].co
+        lm.target_co = skin.matrix_world @ skin.data.vertices[j].co
+        lm.name = f"{len(s.landmarks)}"
+        s.landmarks_index = len(s.landmarks) - 1
+        self.report({'INFO'}, f"pair {len(s.landmarks)}: face vertex {i}, CT skin vertex {j}")
+        return {'FINISHED'}
+
+
+class FACETISSUE_OT_landmark_remove(bpy.types.Operator):
+    """Remove the active landmark pair"""
+
+    bl_idname = "facetissue.landmark_remove"
+    bl_label = "Remove Landmark Pair"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        s = context.scene.facetissue
+        return 0 <= s.landmarks_index < len(s.landmarks)
+
+    def execute(self, context):
+        s = context.scene.facetissue
+        s.landmarks.remove(s.landmarks_index)
+        s.landmarks_index = min(s.landmarks_index, len(s.landmarks) - 1)
+        return {'FINISHED'}
+
+
+class FACETISSUE_OT_landmark_move(bpy.types.Operator):
+    """Move the active landmark pair up or down the list"""
+
+    bl_idname = "facetissue.landmark_move"
+    bl_label = "Move Landmark Pair"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    direction: EnumProperty(items=[('UP', "Up", ""), ('DOWN', "Down", "")])
+
+    @classmethod
+    def poll(cls, context):
+        s = context.scene.facetissue
+        return 0 <= s.landmarks_index < len(s.landmarks)
+
+    def execute(self, context):
+        s = context.scene.facetissue
+        i = s.landmarks_index
+        j = i - 1 if self.direction == 'UP' else i + 1
+        if 0 <= j < len(s.landmarks):
+            s.landmarks.move(i, j)
+            s.landmarks_index = j
+        return {'FINISHED'}
+
+
+class FACETISSUE_OT_align_landmarks(bpy.types.Operator):
+    """Move the face onto the CT skin by the least-squares transform of the enabled pairs
+    (the face object's matrix; its mesh is not touched)"""
+
+    bl_idname = "facetissue.align_landmarks"
+    bl_label = "Align from Pairs"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SIMILARITY')
+
+    def execute(self, context):
+        s = context.scene.facetissue
+        try:
+            face, _skin = face_and_skin(context)
+            src, dst, rows = pair_points(context)
+            fit = reg.fit_transform(src, dst, self.mode)
+        except FaceTissueError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        face.matrix_world = Matrix(fit.matrix.tolist())
+        for lm in s.landmarks:
+            lm.residual = -1.0
+        for k, r in zip(rows, fit.residuals):
+            s.landmarks[k].residual = float(r)
+        worst = int(np.argmax(fit.residuals))
+        s.registration_report = (
+            f"{self.mode.lower()} from {len(rows)} pairs: RMS {fit.rms * 1000:.2f} mm, "
+            f"largest {fit.residuals[worst] * 1000:.2f} mm (pair {rows[worst] + 1})")
+        s.register_mode = self.mode
+        self.report({'INFO'}, s.registration_report)
+        return {'FINISHED'}
+
+
+class FACETISSUE_OT_refine_icp(bpy.types.Operator):
+    """Refine the face's placement on the CT skin surface (point-to-plane ICP, trimming the
+    face parts with no CT counterpart), keeping the registration mode's freedom"""
+
+    bl_idname = "facetissue.refine_icp"
+    bl_label = "Refine on Surface"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    iterations: IntProperty(name="Iterations", default=50, min=1, max=1000)
+
+    def execute(self, context):
+        s = context.scene.facetissue
+        try:
+            face, skin = face_and_skin(context)
+            sv = _world(skin, mesh_vertices(skin.data).astype(np.float64))
+            nearest = reg.bvh_nearest(sv, mesh_triangles(skin.data))
+            start = np.array(face.matrix_world)
+            result = reg.refine_icp(mesh_vertices(face.data).astype(np.float64), start,
+                                    nearest, mode=s.register_mode, iterations=self.iterations)
+        except FaceTissueError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        face.matrix_world = Matrix(result.matrix.tolist())
+        s.registration_report = (f"surface RMS {result.rms_before * 1000:.2f} -> "
+                                 f"{result.rms_after * 1000:.2f} mm ({result.iterations} rounds, "
+                                 f"{result.kept_fraction:.0%} of the face matched)")
+        self.report({'INFO'}, s.registration_report)
+        return {'FINISHED'}
+
+
+classes = (FACETISSUE_OT_landmark_add, FACETISSUE_OT_landmark_remove,
+           FACETISSUE_OT_landmark_move, FACETISSUE_OT_align_landmarks, FACETISSUE_OT_refine_icp)

@@ -1,0 +1,125 @@
+"""Step 3 in Blender: landmark pairs, the fit applied to the face's matrix, refinement."""
+
+import numpy as np
+import pytest
+from conftest import ft, scene_snapshot
+
+pytestmark = pytest.mark.bpy
+
+
+def similarity():
+    a = np.radians(25)
+    r = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    m = np.eye(4)
+    m[:3, :3] = 1.2 * r
+    m[:3, 3] = (0.02, -0.01, 0.03)
+    return m
+
+
+@pytest.fixture
+def reg_scene(bpy_scene, phantom_import):
+    """The CT skin, and as the face its front patch whose mesh sits elsewhere: moved by
+    the inverse of a known similarity, so the right face matrix is that similarity."""
+    bpy = bpy_scene
+    md = __import__(f"{ft.__name__}.operators.mesh_data", fromlist=["x"])
+    sv, sf = phantom_import.skin.vertices.astype(np.float64), phantom_import.skin.faces
+    skin = bpy.data.objects.new("CT Skin", md.mesh_from_arrays("CT Skin", sv, sf))
+    bpy.context.scene.collection.objects.link(skin)
+    front = sf[(sv[sf][:, :, 1] < -0.06).all(axis=1)]
+    used = np.unique(front)
+    remap = np.full(len(sv), -1)
+    remap[used] = np.arange(len(used))
+    m = similarity()
+    inv = np.linalg.inv(m)
+    local = sv[used] @ inv[:3, :3].T + inv[:3, 3]
+    face = bpy.data.objects.new("Face", md.mesh_from_arrays("Face", local, remap[front]))
+    bpy.context.scene.collection.objects.link(face)
+    s = bpy.context.scene.facetissue
+    s.face, s.ct_skin = face, skin
+    return bpy, used, m
+
+
+def add_pairs(bpy, used, picks):
+    for i in picks:
+        assert bpy.ops.facetissue.landmark_add(source_index=int(i),
+                                               target_index=int(used[i])) == {'FINISHED'}
+
+
+def test_pairs_align_the_face_matrix(reg_scene):
+    bpy, used, m = reg_scene
+    s = bpy.context.scene.facetissue
+    add_pairs(bpy, used, np.linspace(0, len(used) - 1, 7).astype(int))
+    assert len(s.landmarks) == 7 and tuple(s.landmarks[2].target_co) != (0, 0, 0)
+    mesh_before = s.face.data.vertices[5].co.copy()
+    assert bpy.ops.facetissue.align_landmarks(mode='SIMILARITY') == {'FINISHED'}
+    np.testing.assert_allclose(np.array(s.face.matrix_world), m, rtol=1e-5, atol=1e-6)
+    assert s.face.data.vertices[5].co == mesh_before  # the mesh is not touched
+    assert all(0 <= lm.residual < 1e-6 for lm in s.landmarks)
+    assert "RMS" in s.registration_report
+    s.landmarks[0].enabled = False
+    assert bpy.ops.facetissue.align_landmarks(mode='RIGID') == {'FINISHED'}
+    r = np.array(s.face.matrix_world)[:3, :3]
+    assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-6)  # rigid: no scale
+    assert s.landmarks[0].residual == -1.0
+
+
+def test_refinement_reduces_the_surface_distance(reg_scene):
+    bpy, used, m = reg_scene
+    s = bpy.context.scene.facetissue
+    add_pairs(bpy, used, np.linspace(0, len(used) - 1, 6).astype(int))
+    bpy.ops.facetissue.align_landmarks(mode='SIMILARITY')
+    off = np.array(s.face.matrix_world)
+    off[:3, 3] += (0.003, -0.002, 0.002)
+    from mathutils import Matrix
+
+    s.face.matrix_world = Matrix(off.tolist())
+    assert bpy.ops.facetissue.refine_icp(iterations=40) == {'FINISHED'}
+    err = np.abs(np.array(s.face.matrix_world) - m).max()
+    assert err < 1e-3, err
+    assert "surface RMS" in s.registration_report
+
+
+def test_bad_pairs_leave_the_face_where_it_was(reg_scene):
+    bpy, used, _m = reg_scene
+    s = bpy.context.scene.facetissue
+    add_pairs(bpy, used, [0, 50])
+    before = (np.array(s.face.matrix_world), scene_snapshot(bpy))
+    with pytest.raises(RuntimeError, match="at least 3 enabled pairs"):
+        bpy.ops.facetissue.align_landmarks()
+    s.landmarks[1].source_index = 10**7
+    add_pairs(bpy, used, [100])
+    with pytest.raises(RuntimeError, match="no longer exists"):
+        bpy.ops.facetissue.align_landmarks()
+    with pytest.raises(RuntimeError, match="select exactly one vertex"):
+        bpy.ops.facetissue.landmark_add()  # nothing selected
+    np.testing.assert_array_equal(np.array(s.face.matrix_world), before[0])
+    s.face = None
+    with pytest.raises(RuntimeError, match="no face mesh"):
+        bpy.ops.facetissue.refine_icp()
+
+
+def test_pairs_from_the_edit_mode_selection_and_save_reload(reg_scene, tmp_path):
+    import bmesh
+
+    bpy, used, _m = reg_scene
+    s = bpy.context.scene.facetissue
+    face, skin = s.face, s.ct_skin
+    for obj in (face, skin):
+        obj.select_set(True)
+    bpy.context.view_layer.objects.active = face
+    bpy.ops.object.mode_set(mode='EDIT')
+    for obj, index in ((face, 12), (skin, int(used[12]))):
+        bm = bmesh.from_edit_mesh(obj.data)
+        for v in bm.verts:
+            v.select = v.index == index
+        bmesh.update_edit_mesh(obj.data)
+    assert bpy.ops.facetissue.landmark_add() == {'FINISHED'}
+    bpy.ops.object.mode_set(mode='OBJECT')
+    lm = s.landmarks[0]
+    assert (lm.source_index, lm.target_index) == (12, int(used[12]))
+    path = str(tmp_path / "pairs.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    s = bpy.context.scene.facetissue
+    assert len(s.landmarks) == 1 and s.landmarks[0].source_index == 12
+    assert s.face.name == "Face" and s.ct_skin.name == "CT Skin"
