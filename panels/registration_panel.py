@@ -69,6 +69,9 @@ def _pair_positions(context):
     return pairs
 
 
+drawn = {"pairs": 0}  # how many times the pairs were drawn (checked by the GUI test)
+
+
 def draw_pairs_3d():
     context = bpy.context
     s = getattr(context.scene, "facetissue", None)
@@ -87,6 +90,7 @@ def draw_pairs_3d():
     shader.uniform_float("color", (1.0, 0.3, 0.3, 1.0))
     batch_for_shader(shader, 'POINTS', {"pos": [b for _k, _a, b, _e in pairs]}).draw(shader)
     gpu.state.blend_set('NONE')
+    drawn["pairs"] += 1
 
 
 def draw_pairs_labels():

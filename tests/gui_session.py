@@ -220,6 +220,17 @@ def paint_step():
         black = int((np.array(s.bad_mask.pixels[:])[0::4] < 0.5).sum())
         print(f"GUI-NOTE a simulated stroke changed {black - state['white']} mask cells")
         check(black > state["white"] + 50, "a brush stroke on the skull paints the bad mask")
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.object.mode_set(mode='OBJECT')
+        s.face = s.ct_bone  # any other mesh: the pairs only have to be drawn
+        for i in (0, 100, 200):
+            bpy.ops.facetissue.landmark_add(source_index=i, target_index=i)
+        return 0.5
+    if state["ticks"] == 4:
+        from bl_ext.user_default.facetissue.panels import registration_panel
+
+        check(registration_panel.drawn["pairs"] > 0, "the landmark pairs are drawn in the viewport")
+        screenshot("gui_pairs.png")
         finish(1 if failures else 0)
     return 0.2
 

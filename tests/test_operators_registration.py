@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import ft, scene_snapshot
+from conftest import SHARED_DATA, SIEMENS_DICOM, ft, scene_snapshot
 
 pytestmark = pytest.mark.bpy
 
@@ -123,3 +123,43 @@ def test_pairs_from_the_edit_mode_selection_and_save_reload(reg_scene, tmp_path)
     s = bpy.context.scene.facetissue
     assert len(s.landmarks) == 1 and s.landmarks[0].source_index == 12
     assert s.face.name == "Face" and s.ct_skin.name == "CT Skin"
+
+
+MEDIAPIPE = SHARED_DATA / "face-mediapipe-canonical" / "canonical_face_model.obj"
+# MediaPipe landmark indices: nose tip, chin, forehead, eye outer corners, mouth corners,
+# cheek edges (right = the patient's right)
+LANDMARKS = {"nose tip": 1, "chin": 152, "forehead": 10, "right eye": 33, "left eye": 263,
+             "right mouth": 61, "left mouth": 291, "right cheek": 234, "left cheek": 454}
+
+
+@pytest.mark.skipif(not (SIEMENS_DICOM.is_dir() and MEDIAPIPE.exists()),
+                    reason="needs ../shared/data: the Siemens series and MediaPipe's face")
+def test_mediapipe_face_onto_the_siemens_skin(bpy_scene):
+    """The real case: a generic face (cm) registered by 9 pairs to a real CT skin."""
+    bpy = bpy_scene
+    obj_io = __import__(f"{ft.__name__}.facetissue_addon.obj", fromlist=["x"])
+    md = __import__(f"{ft.__name__}.operators.mesh_data", fromlist=["x"])
+    assert bpy.ops.facetissue.import_ct(filepath=str(SIEMENS_DICOM)) == {'FINISHED'}
+    s = bpy.context.scene.facetissue
+    v, f = obj_io.read_obj(str(MEDIAPIPE))
+    local = obj_io.y_up_to_lps(v, 0.01)  # centimetres, y up, face toward +z
+    face = bpy.data.objects.new("MediaPipe face", md.mesh_from_arrays("MediaPipe face", local, f))
+    bpy.context.scene.collection.objects.link(face)
+    s.face = face
+    skin = np.array([s.ct_skin.matrix_world @ p.co for p in s.ct_skin.data.vertices])
+    # The artist's picks, made here from a rough placement: the face's nose tip on the
+    # skin's most anterior point of the head, then each landmark's nearest skin vertex.
+    head = skin[skin[:, 2] > np.percentile(skin[:, 2], 60)]
+    nose_ct = head[np.argmin(head[:, 1])]
+    rough = nose_ct - local[LANDMARKS["nose tip"]]
+    for i in LANDMARKS.values():
+        j = int(np.argmin(np.linalg.norm(skin - (local[i] + rough), axis=1)))
+        bpy.ops.facetissue.landmark_add(source_index=i, target_index=j)
+    assert bpy.ops.facetissue.align_landmarks(mode='SIMILARITY') == {'FINISHED'}
+    pairs_rms = float(np.sqrt(np.mean([lm.residual ** 2 for lm in s.landmarks])))
+    assert bpy.ops.facetissue.refine_icp(iterations=50) == {'FINISHED'}
+    report = s.registration_report
+    print(f"MediaPipe -> Siemens: pairs RMS {pairs_rms * 1000:.2f} mm; {report}")
+    after = float(report.split("-> ")[1].split(" mm")[0])
+    before = float(report.split("surface RMS ")[1].split(" ->")[0])
+    assert after < before and after < 5.0  # mm: a generic face on a mannequin's face
