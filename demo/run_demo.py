@@ -9,6 +9,7 @@ Writes demo/out/facetissue_demo.blend and Workbench renders demo/out/*.png.
 """
 
 import argparse
+import importlib
 import math
 import os
 import pathlib
@@ -129,6 +130,47 @@ def exo_surface_step(bpy, skin, bone, camera, fill: str):
     skin.hide_render = bone.hide_render = False
 
 
+def registration_step(bpy, ext, skin):
+    """Step 3: the skin's own face region, moved by a known similarity, registered back
+    from six pairs and refined on the surface; the error against the known pose."""
+    import numpy as np
+
+    md = importlib.import_module(f"{ext.__name__}.operators.mesh_data")
+    sv = md.mesh_vertices(skin.data).astype(np.float64)
+    sf = md.mesh_triangles(skin.data)
+    front = sf[(sv[sf][:, :, 1] < np.percentile(sv[:, 1], 15)).all(axis=1)]
+    used = np.unique(front)
+    remap = np.full(len(sv), -1)
+    remap[used] = np.arange(len(used))
+    a = np.radians(8)
+    known = np.eye(4)
+    known[:3, :3] = 1.05 * np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0],
+                                     [0, 0, 1]])
+    known[:3, 3] = (0.01, -0.02, 0.015)
+    inv = np.linalg.inv(known)
+    face = bpy.data.objects.new("Face", md.mesh_from_arrays(
+        "Face", sv[used] @ inv[:3, :3].T + inv[:3, 3], remap[front]))
+    skin.users_collection[0].objects.link(face)
+    s = bpy.context.scene.facetissue
+    s.face = face
+    rng = np.random.default_rng(3)
+    for i in rng.choice(len(used), 6, replace=False):
+        # a pick is off by up to 2 mm: the artist clicks near, not on, the point
+        near = np.linalg.norm(sv[used] - sv[used[i]], axis=1) < 0.002
+        j = int(used[rng.choice(np.flatnonzero(near))])
+        bpy.ops.facetissue.landmark_add(source_index=int(i), target_index=j)
+    bpy.ops.facetissue.align_landmarks(mode='SIMILARITY')
+    print(f"demo: {s.registration_report}")
+    bpy.ops.facetissue.refine_icp(iterations=50)
+    print(f"demo: refined, {s.registration_report}")
+    local = sv[used] @ inv[:3, :3].T + inv[:3, 3]
+    m = np.array(face.matrix_world)
+    err = np.linalg.norm(local @ m[:3, :3].T + m[:3, 3] - sv[used], axis=1)
+    rms = float(np.sqrt(np.mean(err ** 2)))
+    print(f"demo: registered face against its known pose: RMS {rms * 1000:.3f} mm, "
+          f"largest {err.max() * 1000:.3f} mm")
+
+
 SKULL_OBJ = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
 
 
@@ -207,6 +249,7 @@ def main():
     skin.hide_render = False
     skin_mat.diffuse_color[3] = alpha
     exo_surface_step(bpy, skin, bone, left, args.fill)
+    registration_step(bpy, ext, skin)
     blend = OUT / "facetissue_demo.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     print(f"demo: saved {blend} (bone {len(bone.data.polygons):,}, skin "
