@@ -102,17 +102,19 @@ class FACETISSUE_OT_landmark_add(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class FACETISSUE_OT_landmark_remove(bpy.types.Operator):
+class _OnActivePair:
+    @classmethod
+    def poll(cls, context):
+        s = context.scene.facetissue
+        return 0 <= s.landmarks_index < len(s.landmarks)
+
+
+class FACETISSUE_OT_landmark_remove(_OnActivePair, bpy.types.Operator):
     """Remove the active landmark pair"""
 
     bl_idname = "facetissue.landmark_remove"
     bl_label = "Remove Landmark Pair"
     bl_options = {'REGISTER', 'UNDO'}
-
-    @classmethod
-    def poll(cls, context):
-        s = context.scene.facetissue
-        return 0 <= s.landmarks_index < len(s.landmarks)
 
     def execute(self, context):
         s = context.scene.facetissue
@@ -121,7 +123,7 @@ class FACETISSUE_OT_landmark_remove(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class FACETISSUE_OT_landmark_move(bpy.types.Operator):
+class FACETISSUE_OT_landmark_move(_OnActivePair, bpy.types.Operator):
     """Move the active landmark pair up or down the list"""
 
     bl_idname = "facetissue.landmark_move"
@@ -129,11 +131,6 @@ class FACETISSUE_OT_landmark_move(bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     direction: EnumProperty(items=[('UP', "Up", ""), ('DOWN', "Down", "")])
-
-    @classmethod
-    def poll(cls, context):
-        s = context.scene.facetissue
-        return 0 <= s.landmarks_index < len(s.landmarks)
 
     def execute(self, context):
         s = context.scene.facetissue

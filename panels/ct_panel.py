@@ -2,13 +2,12 @@
 
 import bpy
 
+from .sidebar import SidebarPanel
 
-class FACETISSUE_PT_ct(bpy.types.Panel):
+
+class FACETISSUE_PT_ct(SidebarPanel, bpy.types.Panel):
     bl_label = "1 CT"
     bl_idname = "FACETISSUE_PT_ct"
-    bl_space_type = 'VIEW_3D'
-    bl_region_type = 'UI'
-    bl_category = "Face Tissue"
 
     def draw(self, context):
         layout = self.layout

@@ -7,6 +7,8 @@ from bpy_extras.view3d_utils import location_3d_to_region_2d
 from gpu_extras.batch import batch_for_shader
 from mathutils import Vector
 
+from .sidebar import SidebarPanel
+
 
 class FACETISSUE_UL_landmarks(bpy.types.UIList):
     def draw_item(self, _context, layout, _data, item, _icon, _active_data, _prop, index):
@@ -16,12 +18,9 @@ class FACETISSUE_UL_landmarks(bpy.types.UIList):
         row.label(text=f"{item.residual * 1000:.2f} mm" if item.residual >= 0 else "")
 
 
-class FACETISSUE_PT_registration(bpy.types.Panel):
+class FACETISSUE_PT_registration(SidebarPanel, bpy.types.Panel):
     bl_label = "3 Registration"
     bl_idname = "FACETISSUE_PT_registration"
-    bl_space_type = 'VIEW_3D'
-    bl_region_type = 'UI'
-    bl_category = "Face Tissue"
 
     def draw(self, context):
         layout = self.layout

@@ -2,13 +2,12 @@
 
 import bpy
 
+from .sidebar import SidebarPanel
 
-class FACETISSUE_PT_skull(bpy.types.Panel):
+
+class FACETISSUE_PT_skull(SidebarPanel, bpy.types.Panel):
     bl_label = "2 Skull Surface"
     bl_idname = "FACETISSUE_PT_skull"
-    bl_space_type = 'VIEW_3D'
-    bl_region_type = 'UI'
-    bl_category = "Face Tissue"
 
     def draw(self, context):
         layout = self.layout
