@@ -170,11 +170,9 @@ def contours(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
         # rows whose plane z_r satisfies min z <= z_r < max z (half open: no double count)
         r0 = np.maximum(np.ceil((lo[:, 2] - z0) / dz).astype(np.int64), 0)
         r1 = np.minimum(np.ceil((hi[:, 2] - z0) / dz).astype(np.int64) - 1, rows - 1)
-        count = np.maximum(r1 - r0 + 1, 0)
-        if count.sum() == 0:
+        t_idx, row = _spans(r0, r1)
+        if len(row) == 0:
             continue
-        t_idx = np.repeat(np.arange(len(tri)), count)
-        row = np.repeat(r0, count) + _ramp(count)
         z = z0 + dz * row
         a, m, b = lo[t_idx], mid[t_idx], hi[t_idx]
         seg = np.empty((len(z), 2, 2))
@@ -192,9 +190,12 @@ def contours(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
     return np.concatenate(segs), np.concatenate(seg_rows)
 
 
-def _ramp(count: np.ndarray) -> np.ndarray:
-    """0, 1, ..., count[i] - 1 for each i, concatenated."""
-    return np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+def _spans(first: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every integer of each span first[i]..last[i]: (i, value) pairs, flattened."""
+    count = np.maximum(last - first + 1, 0)
+    owner = np.repeat(np.arange(len(first)), count)
+    ramp = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    return owner, np.repeat(first, count) + ramp
 
 
 def radial_map(vertices: np.ndarray, faces: np.ndarray, frame: CylinderFrame,
@@ -219,11 +220,9 @@ def _rasterise(a: np.ndarray, b: np.ndarray, row: np.ndarray, frame: CylinderFra
     t0, dt = frame.theta_range[0], frame.d_theta
     c0 = np.ceil((lo - t0) / dt - 1e-9).astype(np.int64)
     c1 = np.floor((hi - t0) / dt + 1e-9).astype(np.int64)
-    count = np.maximum(c1 - c0 + 1, 0)
-    if count.sum() == 0:
+    s_idx, col = _spans(c0, c1)
+    if len(col) == 0:
         return
-    s_idx = np.repeat(np.arange(len(a)), count)
-    col = np.repeat(c0, count) + _ramp(count)
     theta = t0 + dt * col
     n_cols = frame.shape[1]
     if frame.full_circle:

@@ -7,8 +7,6 @@ written only once the step has finished, so a cancel or an error leaves the
 scene untouched and a finished job is one undo step.
 """
 
-import time
-
 import bpy
 
 from ..facetissue_addon.errors import FaceTissueError
@@ -88,7 +86,6 @@ class JobOperator:
             return {'CANCELLED'}
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.01, window=context.window)
-        self._started = time.perf_counter()
         wm.modal_handler_add(self)
         self._show(context, Progress(0.0, "starting"))
         return {'RUNNING_MODAL'}
