@@ -263,16 +263,19 @@ class FACETISSUE_OT_new_masks(bpy.types.Operator):
         return {'FINISHED'}
 
 
+def check_mask_sizes(height_map, masks):
+    """Masks painted for another map cannot be read cell by cell against this one."""
+    for m in masks:
+        if m is not None and tuple(m.size) != tuple(height_map.size):
+            raise FaceTissueError(f"{m.name} is {tuple(m.size)}, the height map is "
+                                  f"{tuple(height_map.size)}: make new masks")
+
+
 def ensure_masks(context):
     s = context.scene.facetissue
     if s.use_mask is None or s.bad_mask is None:
         make_masks(context)
-    img = s.height_map
-    for m in (s.use_mask, s.bad_mask):
-        if m is None or tuple(m.size) != tuple(img.size):
-            raise FaceTissueError(
-                f"{m.name if m else 'a mask'} is {tuple(m.size) if m else 'missing'}, the height "
-                f"map is {tuple(img.size)}: make new masks")
+    check_mask_sizes(s.height_map, (s.use_mask, s.bad_mask))
     return s.use_mask, s.bad_mask
 
 
@@ -314,10 +317,7 @@ class FACETISSUE_OT_build_exo_surface(bpy.types.Operator):
         s = context.scene.facetissue
         try:
             img, frame, radius = radius_of(context)
-            for m in (s.use_mask, s.bad_mask):
-                if m is not None and tuple(m.size) != tuple(img.size):
-                    raise FaceTissueError(f"{m.name} is {tuple(m.size)}, the height map is "
-                                          f"{tuple(img.size)}: make new masks")
+            check_mask_sizes(img, (s.use_mask, s.bad_mask))
             keep = read_pixels(s.use_mask) >= 0.5 if s.use_mask else None
             bad = radius <= 0
             if s.bad_mask is not None:
