@@ -7,6 +7,8 @@ written only once the step has finished, so a cancel or an error leaves the
 scene untouched and a finished job is one undo step.
 """
 
+import functools
+
 import bpy
 
 from ..facetissue_addon.errors import FaceTissueError
@@ -25,6 +27,24 @@ def _status_bar_draw(progress: Progress, title: str):
             layout.label(text=f"{title}: {progress.fraction:.0%} {progress.message}")
         layout.label(text="Esc to cancel", icon='EVENT_ESC')
     return draw
+
+
+def reports_errors(execute):
+    """An operator's execute that turns the core's error into a report and a cancel.
+
+    The operators check and compute before they write Blender data, so a cancel
+    leaves the scene as it was.
+    """
+
+    @functools.wraps(execute)
+    def wrapper(self, context):
+        try:
+            return execute(self, context)
+        except FaceTissueError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+
+    return wrapper
 
 
 class JobOperator:

@@ -7,6 +7,7 @@ from mathutils import Matrix
 
 from ..facetissue_addon import registration as reg
 from ..facetissue_addon.errors import FaceTissueError
+from .jobs import reports_errors
 from .mesh_data import mesh_triangles, mesh_vertices
 
 MODE_ITEMS = [
@@ -79,19 +80,16 @@ class FACETISSUE_OT_landmark_add(bpy.types.Operator):
     target_index: IntProperty(name="CT Skin Vertex", default=-1, min=-1,
                               description="Vertex of the CT skin (-1: the selected one)")
 
+    @reports_errors
     def execute(self, context):
         s = context.scene.facetissue
-        try:
-            face, skin = face_and_skin(context)
-            i = self.source_index if self.source_index >= 0 else _selected_vertex(face)
-            j = self.target_index if self.target_index >= 0 else _selected_vertex(skin)
-            for obj, k in ((face, i), (skin, j)):
-                if k >= len(obj.data.vertices):
-                    raise FaceTissueError(f"{obj.name} has no vertex {k} "
-                                          f"({len(obj.data.vertices)} vertices)")
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        face, skin = face_and_skin(context)
+        i = self.source_index if self.source_index >= 0 else _selected_vertex(face)
+        j = self.target_index if self.target_index >= 0 else _selected_vertex(skin)
+        for obj, k in ((face, i), (skin, j)):
+            if k >= len(obj.data.vertices):
+                raise FaceTissueError(f"{obj.name} has no vertex {k} "
+                                      f"({len(obj.data.vertices)} vertices)")
         lm = s.landmarks.add()
         lm.source_index, lm.target_index = i, j
         lm.source_co = face.data.vertices[i].co
@@ -152,15 +150,12 @@ class FACETISSUE_OT_align_landmarks(bpy.types.Operator):
 
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SIMILARITY')
 
+    @reports_errors
     def execute(self, context):
         s = context.scene.facetissue
-        try:
-            face, _skin = face_and_skin(context)
-            src, dst, rows = pair_points(context)
-            fit = reg.fit_transform(src, dst, self.mode)
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        face, _skin = face_and_skin(context)
+        src, dst, rows = pair_points(context)
+        fit = reg.fit_transform(src, dst, self.mode)
         face.matrix_world = Matrix(fit.matrix.tolist())
         for lm in s.landmarks:
             lm.residual = -1.0
@@ -185,18 +180,15 @@ class FACETISSUE_OT_refine_icp(bpy.types.Operator):
 
     iterations: IntProperty(name="Iterations", default=50, min=1, max=1000)
 
+    @reports_errors
     def execute(self, context):
         s = context.scene.facetissue
-        try:
-            face, skin = face_and_skin(context)
-            sv = _world(skin, mesh_vertices(skin.data).astype(np.float64))
-            nearest = reg.bvh_nearest(sv, mesh_triangles(skin.data))
-            start = np.array(face.matrix_world)
-            result = reg.refine_icp(mesh_vertices(face.data).astype(np.float64), start,
-                                    nearest, mode=s.register_mode, iterations=self.iterations)
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        face, skin = face_and_skin(context)
+        sv = _world(skin, mesh_vertices(skin.data).astype(np.float64))
+        nearest = reg.bvh_nearest(sv, mesh_triangles(skin.data))
+        start = np.array(face.matrix_world)
+        result = reg.refine_icp(mesh_vertices(face.data).astype(np.float64), start,
+                                nearest, mode=s.register_mode, iterations=self.iterations)
         face.matrix_world = Matrix(result.matrix.tolist())
         s.registration_report = (f"surface RMS {result.rms_before * 1000:.2f} -> "
                                  f"{result.rms_after * 1000:.2f} mm ({result.iterations} rounds, "

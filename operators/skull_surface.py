@@ -7,6 +7,7 @@ from bpy.props import EnumProperty, IntProperty
 from ..facetissue_addon import heightmap as hm
 from ..facetissue_addon.errors import FaceTissueError
 from ..facetissue_addon.volume import available_memory
+from .jobs import reports_errors
 from .mesh_data import mesh_from_arrays, mesh_triangles, mesh_vertices
 
 HEIGHT_MAP_NAME = "FT Height Map"
@@ -102,32 +103,29 @@ class FACETISSUE_OT_height_map(bpy.types.Operator):
                 "least obliquely"),
                ('CURSOR', "3D Cursor", "Through the 3D cursor (its X and Y)")])
 
+    @reports_errors
     def execute(self, context):
-        try:
-            obj = skull_object(context)
-            v, f = world_mesh(obj)
-            cells = self.resolution_theta * self.resolution_height
-            limit = available_memory()
-            if limit is not None and cells * 64 > limit:
-                raise FaceTissueError(f"a {self.resolution_theta} x {self.resolution_height} "
-                                      "height map would not fit in memory: lower the resolution")
-            heights = hm.skull_heights(v)  # a head-and-chest scan: the skull only
-            if self.center == 'CURSOR':
-                c = context.scene.cursor.location
-                center = (float(c.x), float(c.y))
-            else:
-                center = hm.least_shadowed_center(v, f, heights=heights)
-            frame = hm.frame_for(v, self.resolution_theta, self.resolution_height, center,
-                                 heights)
-            radius = hm.radial_map(v, f, frame)
-            mid = radius[radius.shape[0] // 3:2 * radius.shape[0] // 3]
-            if (mid > 0).mean() < 0.5:
-                raise FaceTissueError(
-                    f"the axis at x={center[0]:.3f}, y={center[1]:.3f} m is outside the skull: "
-                    "most rays miss it; place the 3D cursor inside the skull or use Least Shadowed")
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        obj = skull_object(context)
+        v, f = world_mesh(obj)
+        cells = self.resolution_theta * self.resolution_height
+        limit = available_memory()
+        if limit is not None and cells * 64 > limit:
+            raise FaceTissueError(f"a {self.resolution_theta} x {self.resolution_height} "
+                                  "height map would not fit in memory: lower the resolution")
+        heights = hm.skull_heights(v)  # a head-and-chest scan: the skull only
+        if self.center == 'CURSOR':
+            c = context.scene.cursor.location
+            center = (float(c.x), float(c.y))
+        else:
+            center = hm.least_shadowed_center(v, f, heights=heights)
+        frame = hm.frame_for(v, self.resolution_theta, self.resolution_height, center,
+                             heights)
+        radius = hm.radial_map(v, f, frame)
+        mid = radius[radius.shape[0] // 3:2 * radius.shape[0] // 3]
+        if (mid > 0).mean() < 0.5:
+            raise FaceTissueError(
+                f"the axis at x={center[0]:.3f}, y={center[1]:.3f} m is outside the skull: "
+                "most rays miss it; place the 3D cursor inside the skull or use Least Shadowed")
         r_max = float(radius.max()) * 1.05
         img = new_image(HEIGHT_MAP_NAME, frame.shape[1], frame.shape[0], True)
         write_pixels(img, radius / r_max)
@@ -252,12 +250,9 @@ class FACETISSUE_OT_new_masks(bpy.types.Operator):
     bl_label = "New Masks"
     bl_options = {'REGISTER', 'UNDO'}
 
+    @reports_errors
     def execute(self, context):
-        try:
-            w, h = make_masks(context)
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        w, h = make_masks(context)
         self.report({'INFO'}, f"masks {w} x {h} ready: paint black on the skull "
                     "(Texture Paint) or on the map (Image Editor)")
         return {'FINISHED'}
@@ -287,13 +282,10 @@ class FACETISSUE_OT_suggest_bad_mask(bpy.types.Operator):
     bl_label = "Suggest Bad Mask"
     bl_options = {'REGISTER', 'UNDO'}
 
+    @reports_errors
     def execute(self, context):
-        try:
-            _img, frame, radius = radius_of(context)
-            _use, bad_img = ensure_masks(context)
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        _img, frame, radius = radius_of(context)
+        _use, bad_img = ensure_masks(context)
         bad = hm.suggest_bad_cells(radius, frame)
         write_pixels(bad_img, np.where(bad, 0.0, 1.0).astype(np.float32))
         self.report({'INFO'}, f"bad mask: {bad.mean():.1%} of the cells marked")
@@ -313,25 +305,22 @@ class FACETISSUE_OT_build_exo_surface(bpy.types.Operator):
                 "of their valid neighbours"),
                ('BIHARMONIC', "Biharmonic", "A smooth inpainting of the bad cells")])
 
+    @reports_errors
     def execute(self, context):
         s = context.scene.facetissue
-        try:
-            img, frame, radius = radius_of(context)
-            check_mask_sizes(img, (s.use_mask, s.bad_mask))
-            keep = read_pixels(s.use_mask) >= 0.5 if s.use_mask else None
-            bad = radius <= 0
-            if s.bad_mask is not None:
-                bad |= read_pixels(s.bad_mask) < 0.5
-            if keep is not None:
-                bad &= keep  # cells left out need no value
-            fill = hm.fill_biharmonic if self.fill == 'BIHARMONIC' else hm.fill_by_badness
-            filled = fill(radius, bad, frame.full_circle)
-            if keep is not None:
-                filled = np.where(keep, filled, 0.0)
-            verts, tris = hm.grid_mesh(filled, frame, keep)
-        except FaceTissueError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        img, frame, radius = radius_of(context)
+        check_mask_sizes(img, (s.use_mask, s.bad_mask))
+        keep = read_pixels(s.use_mask) >= 0.5 if s.use_mask else None
+        bad = radius <= 0
+        if s.bad_mask is not None:
+            bad |= read_pixels(s.bad_mask) < 0.5
+        if keep is not None:
+            bad &= keep  # cells left out need no value
+        fill = hm.fill_biharmonic if self.fill == 'BIHARMONIC' else hm.fill_by_badness
+        filled = fill(radius, bad, frame.full_circle)
+        if keep is not None:
+            filled = np.where(keep, filled, 0.0)
+        verts, tris = hm.grid_mesh(filled, frame, keep)
         me = mesh_from_arrays(EXO_NAME, verts, tris)
         obj = s.exo_surface
         if obj is not None and obj.type == 'MESH':
