@@ -1,4 +1,5 @@
-"""The main job at this stage: a CT scan in, bone and skin meshes in a .blend, pictures out.
+"""The pipeline so far: a CT scan in; bone, skin, exo-surface, registered face and tissue
+in a .blend; pictures out.
 
     make demo                 the synthetic head phantom, written as a DICOM series first
     make demo CT=path/to/ct   your own scan (DICOM folder or file, .nrrd, .nii(.gz), .tif)
@@ -71,7 +72,7 @@ def cutaway(bpy, skin):
     return cut
 
 
-def render(bpy, cam, path: pathlib.Path):
+def render(bpy, cam, path: pathlib.Path, color_type: str = 'MATERIAL'):
     scene = bpy.context.scene
     scene.camera = cam
     scene.render.engine = 'BLENDER_WORKBENCH'
@@ -79,7 +80,7 @@ def render(bpy, cam, path: pathlib.Path):
     scene.render.film_transparent = False
     shading = scene.display.shading
     shading.light = 'STUDIO'
-    shading.color_type = 'MATERIAL'
+    shading.color_type = color_type  # 'VERTEX': the active colour attribute
     shading.show_cavity = True
     shading.show_object_outline = False
     scene.display.render_aa = '8'
@@ -171,7 +172,54 @@ def registration_step(bpy, ext, skin):
           f"largest {err.max() * 1000:.3f} mm")
 
 
+def tissue_step(bpy, skin, camera):
+    """Step 4: the registered face extended to the exo-surface; thickness map and prisms."""
+    s = bpy.context.scene.facetissue
+    t = time.perf_counter()
+    bpy.ops.facetissue.build_tissue(max_thickness=0.0, fill='WEIGHTED')
+    print(f"demo: tissue in {time.perf_counter() - t:.2f} s: {s.tissue_report}")
+    bpy.ops.facetissue.fix_inverted(method='LOCAL')
+    print(f"demo: fixed (LOCAL): {s.tissue_report}")
+    bpy.ops.facetissue.check_prisms()
+    print(f"demo: checked: {s.tissue_report}")
+    front = frame_camera(bpy, [s.face], (0.0, 1.0, 0.0), "Tissue front")
+    hidden = [o for o in bpy.context.scene.objects if o.type == 'MESH' and o != s.face]
+    for o in hidden:
+        o.hide_render = True
+    render(bpy, front, OUT / "tissue_thickness.png", 'VERTEX')
+    s.face.hide_render = True
+    s.tissue.hide_render = False
+    s.exo_surface.hide_render = False
+    render(bpy, camera, OUT / "tissue_prisms.png", 'VERTEX')
+    for o in bpy.context.scene.objects:
+        o.hide_render = False
+
+
+def mediapipe_step(bpy, ext):
+    """The report's experiment: MediaPipe's generic face on the generic skull."""
+    if not (SKULL_OBJ.exists() and MEDIAPIPE_OBJ.exists()):
+        print("demo: the skull or the MediaPipe face is not in ../shared/data, skipped")
+        return
+    sys.path.insert(0, str(ROOT / "demo"))
+    from mediapipe_case import mediapipe_on_skull
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    r = mediapipe_on_skull(bpy, ext, SKULL_OBJ, MEDIAPIPE_OBJ)
+    print(f"demo: MediaPipe face on the skull: {r['prisms']} prisms, {r['inverted']} inverted "
+          f"(mean {r['mean'] * 1000:.1f} mm); SCALE: {r['SCALE_report']}; "
+          f"LOCAL: {r['LOCAL_report']}")
+    s = bpy.context.scene.facetissue
+    a = math.radians(35)
+    cam = frame_camera(bpy, [s.tissue], (-math.sin(a), math.cos(a), -0.1), "MediaPipe camera")
+    s.face.hide_render = True
+    s.skull.hide_render = True
+    render(bpy, cam, OUT / "mediapipe_tissue.png", 'VERTEX')
+    bpy.ops.wm.save_as_mainfile(filepath=str(OUT / "facetissue_mediapipe.blend"))
+
+
 SKULL_OBJ = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
+MEDIAPIPE_OBJ = ROOT.parent / "shared" / "data" / "face-mediapipe-canonical" / \
+    "canonical_face_model.obj"
 
 
 def real_skull_step(bpy, ext, fill: str):
@@ -250,11 +298,13 @@ def main():
     skin_mat.diffuse_color[3] = alpha
     exo_surface_step(bpy, skin, bone, left, args.fill)
     registration_step(bpy, ext, skin)
+    tissue_step(bpy, skin, left)
     blend = OUT / "facetissue_demo.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     print(f"demo: saved {blend} (bone {len(bone.data.polygons):,}, skin "
           f"{len(skin.data.polygons):,} triangles)")
     real_skull_step(bpy, ext, args.fill)
+    mediapipe_step(bpy, ext)
     ext.unregister()
 
 

@@ -277,3 +277,25 @@ def write_dicom_series(vol: Volume, folder: str, *, patient_name: str = "FaceTis
         paths.append(path)
     yield Progress(1.0, f"wrote {nz} DICOM slices to {folder}")
     return paths
+
+
+def ellipsoid_mesh(centre, radii, segments: int = 256, rings: int = 128):
+    """A closed triangle mesh on an ellipsoid (millimetres in, millimetres out), outward.
+
+    Rings of constant latitude between two poles; a stand-in wall surface with an
+    analytic truth.
+    """
+    lat = np.linspace(0, np.pi, rings + 1)[1:-1]
+    lon = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    la, lo = np.meshgrid(lat, lon, indexing="ij")
+    unit = np.stack([np.sin(la) * np.cos(lo), np.sin(la) * np.sin(lo), np.cos(la)], -1)
+    unit = np.concatenate([[[0, 0, 1]], unit.reshape(-1, 3), [[0, 0, -1]]])
+    verts = np.asarray(centre, np.float64) + unit * np.asarray(radii, np.float64)
+    ring = np.arange((rings - 1) * segments).reshape(rings - 1, segments) + 1
+    nxt = np.roll(ring, -1, axis=1)
+    a, b, c, d = ring[:-1], nxt[:-1], nxt[1:], ring[1:]
+    quads = np.concatenate([np.stack([a, d, c], -1).reshape(-1, 3),
+                            np.stack([a, c, b], -1).reshape(-1, 3)])
+    top = np.stack([np.zeros(segments, int), ring[0], nxt[0]], -1)
+    bottom = np.stack([np.full(segments, len(verts) - 1), nxt[-1], ring[-1]], -1)
+    return verts, np.concatenate([top, quads, bottom])

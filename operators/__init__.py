@@ -2,9 +2,9 @@
 
 import bpy
 
-from . import handlers, import_ct, properties, registration_ops, skull_surface
+from . import handlers, import_ct, properties, registration_ops, skull_surface, tissue_ops
 
-_modules = (properties, import_ct, skull_surface, registration_ops)
+_modules = (properties, import_ct, skull_surface, registration_ops, tissue_ops)
 classes = tuple(c for m in _modules for c in m.classes)
 
 
@@ -16,6 +16,7 @@ def register():
 
 
 def unregister():
+    tissue_ops.cache.clear()
     handlers.unregister()
     properties.unregister()
     for cls in reversed(classes):

@@ -33,3 +33,58 @@ def mesh_triangles(me: bpy.types.Mesh) -> np.ndarray:
     tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int32)
     me.loop_triangles.foreach_get("vertices", tris)
     return tris.reshape(-1, 3)
+
+
+def mesh_from_polygons(name: str, vertices: np.ndarray, loops: np.ndarray,
+                       loop_starts: np.ndarray) -> bpy.types.Mesh:
+    """A mesh of any polygons: ``loops`` the vertex indices of all polygons in a row,
+    ``loop_starts`` where each polygon begins."""
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(len(vertices))
+    me.vertices.foreach_set("co", np.ascontiguousarray(vertices, dtype=np.float32).ravel())
+    me.loops.add(len(loops))
+    me.loops.foreach_set("vertex_index", np.ascontiguousarray(loops, dtype=np.int32))
+    me.polygons.add(len(loop_starts))
+    me.polygons.foreach_set("loop_start", np.ascontiguousarray(loop_starts, dtype=np.int32))
+    me.update(calc_edges=True)
+    return me
+
+
+def mesh_polygons(me: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """(loops' vertex indices, polygons' loop starts)."""
+    loops = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("vertex_index", loops)
+    starts = np.empty(len(me.polygons), dtype=np.int32)
+    me.polygons.foreach_get("loop_start", starts)
+    return loops, starts
+
+
+def set_attribute(me: bpy.types.Mesh, name: str, domain: str, kind: str,
+                  values: np.ndarray) -> None:
+    """Create or replace a generic attribute and fill it in one call."""
+    attr = me.attributes.get(name)
+    if attr is not None and (attr.domain != domain or attr.data_type != kind):
+        me.attributes.remove(attr)
+        attr = None
+    if attr is None:
+        attr = me.attributes.new(name, kind, domain)
+    field = {"FLOAT_COLOR": "color", "FLOAT_VECTOR": "vector"}.get(kind, "value")
+    attr.data.foreach_set(field, np.ascontiguousarray(values).ravel())
+
+
+def get_attribute(me: bpy.types.Mesh, name: str, domain: str, dtype=np.float32):
+    """A point/face attribute as an array, or None when the mesh has none of that name."""
+    attr = me.attributes.get(name)
+    if attr is None or attr.domain != domain:
+        return None
+    out = np.empty(len(attr.data), dtype=dtype)
+    attr.data.foreach_get("value", out)
+    return out
+
+
+def set_colours(me: bpy.types.Mesh, name: str, corner_rgba: np.ndarray) -> None:
+    """A corner colour attribute (linear RGBA) made the one Solid mode shows."""
+    set_attribute(me, name, 'CORNER', 'FLOAT_COLOR', corner_rgba.astype(np.float32))
+    attr = me.color_attributes[name]
+    me.color_attributes.active_color = attr
+    me.color_attributes.render_color_index = me.color_attributes.find(name)

@@ -1,6 +1,7 @@
 """Scene settings (``scene.facetissue``): the pipeline's objects and the artist's choices."""
 
 import bpy
+import numpy as np
 from bpy.props import (
     BoolProperty,
     CollectionProperty,
@@ -41,6 +42,17 @@ class FaceTissueLandmark(bpy.types.PropertyGroup):
     residual: FloatProperty(name="Residual", default=-1.0, subtype='DISTANCE',
                             description="Distance between the pair after the last fit "
                                         "(-1: not fitted)")
+
+
+def _swatch(i: int):
+    def get(_self):
+        from ..facetissue_addon.tissue import thickness_colours
+
+        return tuple(thickness_colours(np.array([i / (SWATCHES - 1)]), 1.0)[0])
+    return get
+
+
+SWATCHES = 6
 
 
 class FaceTissueSettings(bpy.types.PropertyGroup):
@@ -103,6 +115,42 @@ class FaceTissueSettings(bpy.types.PropertyGroup):
     exo_surface: PointerProperty(
         name="Exo-surface", type=bpy.types.Object, poll=_is_mesh,
         description="The closed, smooth outer skull surface (the wall surface)")
+
+    # Step 4: tissue
+    tissue: PointerProperty(
+        name="Tissue", type=bpy.types.Object, poll=_is_mesh,
+        description="The prismatic tissue model built from the face and the exo-surface")
+    tissue_report: StringProperty(name="Last Tissue Result")
+    max_thickness: FloatProperty(
+        name="Max Thickness", default=0.0, min=0.0, soft_max=0.05, subtype='DISTANCE',
+        unit='LENGTH', description="Thicker hits are rejected and filled from the neighbours "
+        "(0: no limit)")
+    tissue_fill: EnumProperty(
+        name="Fill", default='WEIGHTED',
+        items=[('UNIFORM', "Uniform", "The plain mean of the neighbours' thickness"),
+               ('WEIGHTED', "Weighted", "Neighbours weighted by nearness and normal likeness")],
+        description="How rejected vertices take their thickness from their neighbours")
+    problem_group: StringProperty(
+        name="Problem Group", default="FT Problem",
+        description="Vertex group of the face whose vertices are filled from their neighbours")
+    user_thickness: FloatProperty(
+        name="Thickness", default=0.005, min=0.0, soft_max=0.05, subtype='DISTANCE',
+        unit='LENGTH', description="Thickness Set Thickness gives the selected face vertices")
+    fix_method: EnumProperty(
+        name="Fix", default='LOCAL',
+        items=[('LOCAL', "Local", "Move the inner points of inverted prisms along the "
+                "exo-surface; the thickness stays"),
+               ('SCALE', "Scale", "Shrink all thickness by one factor (the report's way)")],
+        description="How inverted prisms are fixed")
+    tissue_scale_max: FloatProperty(
+        name="Scale Top", default=0.02, subtype='DISTANCE', unit='LENGTH',
+        description="Thickness shown in the colour map's last colour")
+
+
+for _i in range(SWATCHES):
+    FaceTissueSettings.__annotations__[f"swatch_{_i}"] = FloatVectorProperty(
+        name="Thickness Colour", size=3, subtype='COLOR_GAMMA', get=_swatch(_i),
+        description="The thickness colour map (viridis): thin to thick")
 
 
 classes = (FaceTissueLandmark, FaceTissueSettings)

@@ -2,9 +2,10 @@
 
 import bpy
 
-from . import ct_panel, registration_panel, skull_panel
+from . import ct_panel, registration_panel, skull_panel, tissue_panel
 
-classes = ct_panel.classes + skull_panel.classes + registration_panel.classes
+classes = (ct_panel.classes + skull_panel.classes + registration_panel.classes
+           + tissue_panel.classes)
 
 
 def menu_import(self, _context):

@@ -1,0 +1,509 @@
+"""Section 5: the prismatic tissue model between the seed surface (the face) and the wall
+surface (the skull exo-surface).
+
+Every face triangle is extended inward along the negative vertex normals to the
+wall; a prism is the face triangle plus the triangle of its vertices' inner
+points. Rays are cast once (``cast_rays``) and kept, so the rules and the
+filling (``thickness_from_rays``) can be redone at interactive rates when the
+artist changes the maximum thickness.
+
+Arrays are world space, metres, float64; vertex normals are unit vectors
+pointing out of the face (away from the skull).
+"""
+
+import gc
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FaceTissueError
+
+# Why each vertex has the thickness it has (the ``ft_reason`` attribute).
+HIT, NO_HIT, BACK_FACING, TOO_THICK, PROBLEM, USER = 0, 1, 2, 3, 4, 5
+FILLED = 10  # added to the reason of a vertex whose thickness came from its neighbours
+REASON_NAMES = {HIT: "hit", NO_HIT: "no hit", BACK_FACING: "back of the wall",
+                TOO_THICK: "too thick", PROBLEM: "problem vertex", USER: "user thickness"}
+FILLS = ("UNIFORM", "WEIGHTED")
+CREASE_ANGLE = np.radians(30.0)  # WEIGHTED: a neighbour's normal this far off weighs 1/e
+
+
+@dataclass
+class SeedSurface:
+    """The face as triangles, with what the rays and the filling need."""
+
+    vertices: np.ndarray  # (N, 3)
+    triangles: np.ndarray  # (F, 3) int
+    normals: np.ndarray  # (N, 3) unit, angle-weighted
+    topology: "Topology"
+
+    @property
+    def n(self) -> int:
+        return len(self.vertices)
+
+    def neighbour_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.topology.rows, self.topology.cols
+
+    def neighbours(self, i: int) -> np.ndarray:
+        return self.topology.cols[self.topology.rows == i]
+
+
+@dataclass
+class Topology:
+    """What depends on the triangles only: kept while the face just moves."""
+
+    rows: np.ndarray  # every directed vertex-neighbour pair (rows[k], cols[k]), once each
+    cols: np.ndarray
+    boundary: np.ndarray  # (B, 2) edges of one triangle only, in that triangle's winding
+
+
+def topology(triangles: np.ndarray, n: int) -> Topology:
+    t = np.asarray(triangles, np.int64)
+    edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    key = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
+    unique, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    a, b = unique // n, unique % n
+    return Topology(np.concatenate([a, b]), np.concatenate([b, a]),
+                    edges[counts[inverse.ravel()] == 1])
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Angle-weighted vertex normals (as Blender computes them); zero where undefined."""
+    p = vertices[triangles]
+    e = [p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]]
+    fn = np.cross(e[0], -e[2])
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn = np.divide(fn, length, out=np.zeros_like(fn), where=length > 0)
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        a, b = -e[(k + 2) % 3], e[k]  # the two edges leaving corner k
+        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(la * lb, 1e-30)
+        w = fn * np.arccos(np.clip(cos, -1.0, 1.0))[:, None]
+        for c in range(3):
+            normals[:, c] += np.bincount(triangles[:, k], w[:, c], len(vertices))
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
+def seed_surface(vertices: np.ndarray, triangles: np.ndarray,
+                 topo: Topology | None = None) -> SeedSurface:
+    vertices = np.asarray(vertices, np.float64)
+    triangles = np.asarray(triangles, np.int64).reshape(-1, 3)
+    if len(triangles) == 0:
+        raise FaceTissueError("the face has no polygons: a tissue needs face triangles")
+    if topo is None:
+        topo = topology(triangles, len(vertices))
+    return SeedSurface(vertices, triangles, vertex_normals(vertices, triangles), topo)
+
+
+def check_outward(seed: SeedSurface, wall_center: np.ndarray) -> None:
+    """Refuse a face whose normals point toward the skull: its rays would go outward."""
+    used = np.linalg.norm(seed.normals, axis=1) > 0
+    outward = np.einsum("ij,ij->i", seed.normals[used], seed.vertices[used] - wall_center)
+    if np.mean(outward < 0) > 0.5:
+        raise FaceTissueError(
+            f"the face's normals point inward (toward the skull) at {np.mean(outward < 0):.0%} "
+            "of its vertices: flip them (Edit Mode > Mesh > Normals > Flip) and build again")
+
+
+@dataclass
+class RayHits:
+    """Where the ray from each face vertex along its negative normal meets the wall."""
+
+    distance: np.ndarray  # (N,) metres, inf where no hit
+    back_facing: np.ndarray  # (N,) bool: the first hit is on the back of the wall
+
+
+def cast_rays(seed: SeedSurface, bvh) -> RayHits:
+    """One ``BVHTree.ray_cast`` per vertex along its negative normal.
+
+    Back-facing (section 5.1 step 4): the angle between the ray and the outward
+    normal of the triangle it hits is 90 degrees or less.
+    """
+    origins = seed.vertices.tolist()
+    directions = (-seed.normals).tolist()
+    ray_cast = bvh.ray_cast
+    # The hits are tuples the garbage collector would scan again and again as they pile up.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        hits = [ray_cast(o, d) for o, d in zip(origins, directions)]
+    finally:
+        if collecting:
+            gc.enable()
+    inf = np.inf
+    distance = np.fromiter((inf if h[3] is None else h[3] for h in hits), np.float64, len(hits))
+    hit = np.isfinite(distance)
+    normals = np.zeros((len(hits), 3))
+    normals[hit] = np.fromiter((c for h in hits if h[1] is not None for c in h[1]),
+                               np.float64, 3 * int(hit.sum())).reshape(-1, 3)
+    back = hit & (np.einsum("ij,ij->i", normals, -seed.normals) >= 0)
+    undefined = np.linalg.norm(seed.normals, axis=1) == 0  # a vertex of no triangle
+    distance[undefined] = np.inf
+    return RayHits(distance, back & ~undefined)
+
+
+@dataclass
+class Thickness:
+    values: np.ndarray  # (N,) metres
+    reason: np.ndarray  # (N,) int: HIT..USER, + FILLED where taken from the neighbours
+    no_source: int = 0  # vertices whose whole piece of face had no thickness to fill from
+    capped: int = 0  # user thicknesses reduced to the maximum thickness
+
+
+def fill_weights(seed: SeedSurface, fill: str, rows: np.ndarray | None = None,
+                 cols: np.ndarray | None = None) -> np.ndarray:
+    """Weight of each directed neighbour edge (all, or those given): 1, or nearness
+    (1 / distance) times normal likeness (exp(-(angle / 30 degrees)^2))."""
+    if rows is None:
+        rows, cols = seed.neighbour_pairs()
+    if fill == "UNIFORM":
+        return np.ones(len(rows))
+    if fill != "WEIGHTED":
+        raise FaceTissueError(f"unknown fill {fill!r}: use one of {', '.join(FILLS)}")
+    distance = np.linalg.norm(seed.vertices[rows] - seed.vertices[cols], axis=1)
+    cos = np.einsum("ij,ij->i", seed.normals[rows], seed.normals[cols])
+    angle = np.arccos(np.clip(cos, -1.0, 1.0))
+    # Neighbours across a crease (the nose's side, the lips) say little about this vertex.
+    weight = np.exp(-(angle / CREASE_ANGLE) ** 2) / np.maximum(distance, 1e-9)
+    return np.maximum(weight, 1e-12)  # never zero: a vertex always takes some value
+
+
+def fill_from_neighbours(seed: SeedSurface, values: np.ndarray, bad: np.ndarray,
+                         fill: str = "WEIGHTED") -> tuple[np.ndarray, np.ndarray]:
+    """Section 5.1 step 7: bad vertices, least bad first, take the (weighted) mean of their
+    good neighbours, until none is left.
+
+    Badness is the number of bad neighbours; each round fills every bad vertex of
+    the lowest badness that has a good neighbour. Returns the values and the bad
+    vertices that no good vertex could reach.
+    """
+    values = np.where(bad, 0.0, values)
+    bad = bad.copy()
+    rows, cols = seed.neighbour_pairs()
+    # Only the edges out of bad vertices matter; the rounds work on those alone.
+    keep = bad[rows]
+    rows, cols = rows[keep], cols[keep]
+    weights = fill_weights(seed, fill, rows, cols)
+    n = seed.n
+    while True:
+        good_edge = ~bad[cols]
+        n_good = np.bincount(rows, good_edge, n)
+        candidates = bad & (n_good > 0)
+        if not candidates.any():
+            return values, bad
+        badness = np.bincount(rows, ~good_edge, n)
+        take = candidates & (badness == badness[candidates].min())
+        w = np.where(good_edge & take[rows], weights, 0.0)
+        total = np.bincount(rows, w * values[cols], n)
+        wsum = np.bincount(rows, w, n)
+        values[take] = total[take] / wsum[take]
+        bad[take] = False
+
+
+def thickness_from_rays(seed: SeedSurface, rays: RayHits, max_thickness: float = 0.0,
+                        problem: np.ndarray | None = None, user: np.ndarray | None = None,
+                        fill: str = "WEIGHTED") -> Thickness:
+    """Section 5.1 steps 2-7: the rules, the user's thicknesses, then the filling."""
+    n = seed.n
+    values = rays.distance.copy()
+    reason = np.full(n, HIT, np.int32)
+    reason[~np.isfinite(values)] = NO_HIT
+    reason[rays.back_facing] = BACK_FACING
+    if max_thickness > 0:
+        reason[(reason == HIT) & (values > max_thickness)] = TOO_THICK
+    if problem is not None:
+        reason[np.asarray(problem, bool)] = PROBLEM
+    capped = 0
+    if user is not None:
+        user = np.asarray(user, np.float64)
+        # The artist's value wins over a ray as well: it is what they asked for.
+        given = user > 0
+        values[given] = user[given]
+        reason[given] = USER
+        if max_thickness > 0:
+            capped = int(np.count_nonzero(values[given] > max_thickness))
+            values[given] = np.minimum(values[given], max_thickness)
+    bad = (reason != HIT) & (reason != USER)
+    if not (~bad).any():
+        raise FaceTissueError(
+            "no ray from the face reaches the front of the wall (and no thickness is set by "
+            "hand): is the face registered onto the skull, outside its exo-surface?")
+    if fill not in FILLS:
+        raise FaceTissueError(f"unknown fill {fill!r}: use one of {', '.join(FILLS)}")
+    values, unreached = fill_from_neighbours(seed, values, bad, fill)
+    if unreached.any():
+        # Pieces of face with no good vertex at all: the typical thickness is the best guess.
+        values[unreached] = np.median(values[~bad])
+    reason[bad] += FILLED
+    return Thickness(values, reason, int(unreached.sum()), capped)
+
+
+# -- prisms ------------------------------------------------------------------------------------
+
+def inner_points(seed: SeedSurface, thickness: np.ndarray) -> np.ndarray:
+    return seed.vertices - seed.normals * thickness[:, None]
+
+
+def corner_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(F, 6): at each corner of each prism, the determinant of its two edges in its own
+    triangle and its edge to the other triangle, signed so a proper prism is positive.
+
+    At a corner the two in-triangle edges' cross product is twice the triangle's
+    area along its normal, the same at its three corners; so the six are the outer
+    and the inner normal each against the three pillars (outer minus inner point).
+    """
+    a, b, c = (outer[triangles[:, k]] for k in range(3))
+    ai, bi, ci = (inner[triangles[:, k]] for k in range(3))
+    n_out = np.cross(b - a, c - a)
+    n_in = np.cross(bi - ai, ci - ai)
+    pillars = [a - ai, b - bi, c - ci]
+    return np.stack([np.einsum("ij,ij->i", n, p) for n in (n_out, n_in) for p in pillars],
+                    axis=1)
+
+
+def inverted_prisms(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """A prism is inverted where a FEM solver rejects it: a corner Jacobian <= 0."""
+    return (corner_jacobians(outer, inner, triangles) <= 0).any(axis=1)
+
+
+@dataclass
+class Tissue:
+    seed: SeedSurface
+    thickness: Thickness
+    inner: np.ndarray  # (N, 3)
+    inverted: np.ndarray  # (F,) bool
+
+    @property
+    def summary(self) -> str:
+        t = self.thickness.values * 1000
+        filled = int(np.count_nonzero(self.thickness.reason >= FILLED))
+        text = (f"{len(self.seed.triangles):,} prisms, thickness {t.min():.1f}-{t.max():.1f} mm "
+                f"(mean {t.mean():.1f}), {filled:,} of {self.seed.n:,} vertices filled, "
+                f"{int(self.inverted.sum())} inverted")
+        if self.thickness.no_source:
+            text += f"; {self.thickness.no_source} given the median (no neighbour to fill from)"
+        if self.thickness.capped:
+            text += f"; {self.thickness.capped} user thicknesses capped at the maximum"
+        return text
+
+
+def build(seed: SeedSurface, rays: RayHits, **rules) -> Tissue:
+    """Steps 2-10 from rays already cast: thickness, inner points, inverted prisms."""
+    th = thickness_from_rays(seed, rays, **rules)
+    inner = inner_points(seed, th.values)
+    return Tissue(seed, th, inner, inverted_prisms(seed.vertices, inner, seed.triangles))
+
+
+def tissue_polygons(n: int, triangles: np.ndarray,
+                    boundary: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The tissue mesh's faces as (loops, loop_starts): the F face triangles, the F inner
+    triangles (reversed, so the solid's normals point out), then a quad on every
+    boundary edge. Vertices are the face's ``0..N-1`` and their inner points ``N..2N-1``."""
+    triangles = np.asarray(triangles, np.int64)
+    inner = triangles[:, ::-1] + n
+    edges = topology(triangles, n).boundary if boundary is None else boundary
+    sides = np.stack([edges[:, 0], edges[:, 0] + n, edges[:, 1] + n, edges[:, 1]], axis=1)
+    loops = np.concatenate([triangles.ravel(), inner.ravel(), sides.ravel()])
+    f = len(triangles)
+    starts = np.concatenate([np.arange(0, 6 * f, 3), 6 * f + np.arange(0, 4 * len(sides), 4)])
+    return loops, starts
+
+
+def read_prisms(vertices: np.ndarray, loops: np.ndarray, loop_starts: np.ndarray,
+                prisms: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The prisms of a tissue mesh as it is now: (outer points, inner points, triangles).
+
+    Checks that the layout (``tissue_polygons``) is still there after the artist's edits.
+    """
+    n2 = len(vertices)
+    if n2 % 2 or prisms <= 0 or len(loop_starts) < 2 * prisms:
+        raise FaceTissueError("the tissue mesh no longer has its prism layout (vertices or "
+                              "faces were added or removed): build the tissue again")
+    n = n2 // 2
+    sizes = np.diff(np.append(loop_starts, len(loops)))
+    if (sizes[:2 * prisms] != 3).any():
+        raise FaceTissueError("the tissue's first faces are no longer triangles: build the "
+                              "tissue again")
+    tri = loops[loop_starts[:prisms, None] + np.arange(3)]
+    inner_tri = loops[loop_starts[prisms:2 * prisms, None] + np.arange(3)]
+    if tri.max() >= n or not np.array_equal(np.sort(inner_tri, axis=1), np.sort(tri, axis=1) + n):
+        raise FaceTissueError("the tissue's faces no longer pair each face triangle with its "
+                              "inner triangle: build the tissue again")
+    return vertices[:n], vertices[n:], tri
+
+
+# -- fixing inverted prisms --------------------------------------------------------------------
+
+@dataclass
+class Fix:
+    inner: np.ndarray
+    before: int  # inverted prisms
+    after: int
+    mean_before: float  # metres
+    mean_after: float
+    scale: float = 1.0  # SCALE: the factor applied to every thickness
+    unfixable: int = 0  # prisms whose face triangle no pillar change can right
+
+    @property
+    def summary(self) -> str:
+        text = (f"{self.before} -> {self.after} inverted prisms, mean thickness "
+                f"{self.mean_before * 1000:.2f} -> {self.mean_after * 1000:.2f} mm")
+        if self.scale != 1.0:
+            text += f" (all thickness x{self.scale:.3f})"
+        if self.unfixable:
+            text += (f"; {self.unfixable} cannot be fixed by moving inner points (their face "
+                     "triangle is degenerate or folds over its own pillars)")
+        return text
+
+
+def _pillar_lengths(outer, inner):
+    return np.linalg.norm(outer - inner, axis=1)
+
+
+def _unfixable(outer, inner, triangles):
+    """Prisms whose outer corners are wrong: only the face itself can fix those."""
+    return (corner_jacobians(outer, inner, triangles)[:, :3] <= 0).any(axis=1)
+
+
+def fix_by_scaling(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> Fix:
+    """The report's way: shrink every pillar by one factor until no prism is inverted.
+
+    Pillars keep their direction and their length ratios. Steps of 5% as in the
+    report, then bisection to the largest factor that works.
+    """
+    before = inverted_prisms(outer, inner, triangles)
+    unfixable = _unfixable(outer, inner, triangles)
+    pillars = outer - inner
+    mean = float(_pillar_lengths(outer, inner).mean())
+
+    def inverted_at(s):
+        return int(np.count_nonzero(inverted_prisms(outer, outer - s * pillars, triangles)
+                                    & ~unfixable))
+
+    good, bad = 1.0, None
+    if inverted_at(1.0):
+        bad, good = 1.0, 0.95
+        while inverted_at(good) and good > 1e-3:
+            bad, good = good, good * 0.95
+        for _ in range(30):
+            mid = 0.5 * (good + bad)
+            good, bad = (mid, bad) if not inverted_at(mid) else (good, mid)
+    new_inner = outer - good * pillars
+    return Fix(new_inner, int(before.sum()),
+               int(inverted_prisms(outer, new_inner, triangles).sum()), mean,
+               float(_pillar_lengths(outer, new_inner).mean()), good, int(unfixable.sum()))
+
+
+def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
+                project=None, on_wall: np.ndarray | None = None, rings: int = 12,
+                iterations: int = 200) -> Fix:
+    """Fix inverted prisms without thinning the tissue as a whole.
+
+    Only the inner points of inverted prisms and of a few rings around them move:
+    they are relaxed (each toward the mean of its neighbours, a Laplacian
+    smoothing of the inner surface), which untangles the folds where pillars
+    cross, and put back on the wall by ``project`` (points -> points, e.g. the
+    nearest point of the exo-surface) so the tissue stays on the bone (only the
+    points in ``on_wall``, all when it is None). The region
+    grows by a ring while prisms stay inverted. What is still inverted after
+    that is shortened along its pillars, a little at a time, as the last resort.
+    """
+    n = len(outer)
+    inner = inner.copy()
+    before = inverted_prisms(outer, inner, triangles)
+    unfixable = _unfixable(outer, inner, triangles)
+    mean = float(_pillar_lengths(outer, inner).mean())
+    topo = topology(triangles, n)
+    rows, cols = topo.rows, topo.cols
+    # Boundary vertices move along the boundary only: smoothing them over their one-sided
+    # neighbourhood would pull the tissue's edge inward.
+    boundary = np.zeros(n, bool)
+    b_edges = topo.boundary
+    boundary[b_edges.ravel()] = True
+    b_edges = np.concatenate([b_edges, b_edges[:, ::-1]])
+    inside = ~boundary[rows]
+    rows = np.concatenate([rows[inside], b_edges[:, 0]])
+    cols = np.concatenate([cols[inside], b_edges[:, 1]])
+    degree = np.bincount(rows, minlength=n).astype(np.float64)
+
+    def remaining():
+        return inverted_prisms(outer, inner, triangles) & ~unfixable
+
+    inv = remaining()
+    best, best_count = inner.copy(), int(inv.sum())
+    region = np.zeros(n, bool)
+    region[triangles[inv].ravel()] = True
+    for _ring in range(rings):
+        if not best_count:
+            break
+        grown = region.copy()
+        grown[cols[region[rows]]] = True
+        region = grown
+        moving = region & (degree > 0)
+        attached = moving if on_wall is None else moving & on_wall
+        for it in range(iterations):
+            total = np.stack([np.bincount(rows, inner[cols, k], n) for k in range(3)], axis=1)
+            mean_nb = total / np.maximum(degree, 1)[:, None]
+            inner[moving] = 0.5 * inner[moving] + 0.5 * mean_nb[moving]
+            if it % 10 == 9:
+                if project is not None and attached.any():
+                    inner[attached] = project(inner[attached])
+                count = int(remaining().sum())
+                if count < best_count:
+                    best, best_count = inner.copy(), count
+                if not count:
+                    break
+        # Smoothing can make a strongly curved region worse; never keep that.
+        inner = best.copy()
+        region[triangles[remaining()].ravel()] = True
+    # Last resort for what is left: pillars straightened along the vertex normals and
+    # shortened, 10% at a time, on those prisms' vertices only.
+    normals = vertex_normals(outer, triangles)
+    inv = remaining()
+    for k in range(40):
+        if not inv.any():
+            break
+        shrink = np.zeros(n, bool)
+        shrink[triangles[inv].ravel()] = True
+        length = _pillar_lengths(outer[shrink], inner[shrink]) * (1.0 if k == 0 else 0.9)
+        inner[shrink] = outer[shrink] - normals[shrink] * length[:, None]
+        inv = remaining()
+    return Fix(inner, int(before.sum()), int(inverted_prisms(outer, inner, triangles).sum()),
+               mean, float(_pillar_lengths(outer, inner).mean()), 1.0, int(unfixable.sum()))
+
+
+# -- the thickness colour map ------------------------------------------------------------------
+
+# Viridis (matplotlib, CC0), sRGB, at 0, 0.1, ..., 1: perceptually uniform and colour-blind safe.
+VIRIDIS = np.array([
+    (0.267, 0.005, 0.329), (0.283, 0.141, 0.458), (0.254, 0.265, 0.530), (0.207, 0.372, 0.553),
+    (0.164, 0.471, 0.558), (0.128, 0.567, 0.551), (0.135, 0.659, 0.518), (0.267, 0.749, 0.441),
+    (0.478, 0.821, 0.318), (0.741, 0.873, 0.150), (0.993, 0.906, 0.144)])
+INVERTED_SRGB = (0.9, 0.05, 0.05)
+
+
+def colour_scale_max(thickness: np.ndarray) -> float:
+    """A round top of the scale (metres): the next whole millimetre above the 99th percentile."""
+    if len(thickness) == 0:
+        return 0.001
+    return max(np.ceil(np.percentile(thickness, 99) * 1000), 1.0) / 1000
+
+
+def thickness_colours(thickness: np.ndarray, top: float) -> np.ndarray:
+    """(N, 3) sRGB viridis colours for thickness in [0, top]."""
+    x = np.clip(thickness / top, 0.0, 1.0) * (len(VIRIDIS) - 1)
+    i = np.minimum(x.astype(int), len(VIRIDIS) - 2)
+    f = (x - i)[:, None]
+    return VIRIDIS[i] * (1 - f) + VIRIDIS[i + 1] * f
+
+
+def linear_colours(thickness: np.ndarray, top: float) -> np.ndarray:
+    """(N, 4) linear RGBA of the colour map, what a float colour attribute stores."""
+    rgba = np.ones((len(thickness), 4), np.float32)
+    rgba[:, :3] = srgb_to_linear(thickness_colours(thickness, top))
+    return rgba
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)

@@ -1,0 +1,485 @@
+"""Step 4, the tissue: prisms from the face to the exo-surface, thickness shown on both,
+inverted prisms found and fixed."""
+
+import contextlib
+import zlib
+
+import bpy
+import numpy as np
+from bpy.props import EnumProperty, FloatProperty, StringProperty
+from mathutils.bvhtree import BVHTree
+
+from ..facetissue_addon import tissue as tis
+from ..facetissue_addon.errors import FaceTissueError
+from .jobs import reports_errors
+from .mesh_data import (
+    get_attribute,
+    mesh_from_polygons,
+    mesh_polygons,
+    mesh_triangles,
+    mesh_vertices,
+    set_attribute,
+    set_colours,
+)
+
+TISSUE_NAME = "FT Tissue"
+COLOUR_ATTRIBUTE = "thickness_color"
+USER_ATTRIBUTE = "ft_user_thickness"
+FILL_ITEMS = [
+    ('UNIFORM', "Uniform", "The report's way: the plain mean of the neighbours' thickness"),
+    ('WEIGHTED', "Weighted", "Neighbours weighted by nearness and by how alike their normals "
+     "are, so thickness does not leak across creases"),
+]
+FIX_ITEMS = [
+    ('LOCAL', "Local", "Move only the inner points of inverted prisms and their neighbours, "
+     "along the exo-surface: the tissue keeps its thickness"),
+    ('SCALE', "Scale", "The report's way: shrink all thickness by one factor, keeping the "
+     "ratios, until no prism is inverted"),
+]
+
+
+# -- reading the scene ---------------------------------------------------------------------
+
+def _world(obj, local: np.ndarray) -> np.ndarray:
+    m = np.array(obj.matrix_world)
+    return local.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
+def _crc(*arrays) -> int:
+    crc = 0
+    for a in arrays:
+        crc = zlib.crc32(np.ascontiguousarray(a).tobytes(), crc)
+    return crc
+
+
+def face_and_wall(context):
+    s = context.scene.facetissue
+    if s.face is None or s.face.type != 'MESH':
+        raise FaceTissueError("no face set: pick the face mesh (the seed surface) in the "
+                              "Tissue panel")
+    if s.exo_surface is None or s.exo_surface.type != 'MESH':
+        raise FaceTissueError("no exo-surface set: build it in the Skull Surface panel or pick "
+                              "the wall surface")
+    if s.face == s.exo_surface:
+        raise FaceTissueError("the face and the exo-surface are the same object")
+    return s.face, s.exo_surface
+
+
+def face_arrays(face):
+    """World vertices and triangles (polygons triangulated, in order) of the face's mesh."""
+    if face.mode == 'EDIT':
+        face.update_from_editmode()
+    me = face.data
+    if len(me.polygons) == 0:
+        raise FaceTissueError(f"{face.name} has no polygons: a tissue needs face triangles")
+    return _world(face, mesh_vertices(me)), mesh_triangles(me).astype(np.int64)
+
+
+def problem_vertices(face, group: str) -> np.ndarray | None:
+    vg = face.vertex_groups.get(group) if group else None
+    if vg is None:
+        return None
+    # Blender has no bulk access to vertex group weights; bmesh's deform layer is the
+    # quickest way to read one group for every vertex.
+    import bmesh
+
+    bm = bmesh.new()
+    try:
+        bm.from_mesh(face.data)
+        layer = bm.verts.layers.deform.active
+        if layer is None:
+            return None
+        k = vg.index
+        return np.fromiter((v[layer].get(k, 0.0) > 0 for v in bm.verts), bool, len(bm.verts))
+    finally:
+        bm.free()
+
+
+class _Cache:
+    """The last wall tree, face topology and rays: rebuilding with other rules (a new
+    maximum thickness, the other fill) casts nothing again, and a face that only moved
+    keeps its topology."""
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self):
+        self.wall_key = self.wall = self.wall_center = None
+        self.topology_key = self.topology = None
+        self.rays_key = self.seed = self.rays = None
+
+    def wall_tree(self, obj):
+        me = obj.data
+        verts = _world(obj, mesh_vertices(me))
+        key = (obj.name, len(me.polygons), _crc(verts))
+        if key != self.wall_key:
+            tris = mesh_triangles(me)
+            if len(tris) == 0:
+                raise FaceTissueError(f"{obj.name} has no polygons to cast rays against")
+            self.wall = BVHTree.FromPolygons(verts.tolist(), tris.tolist())
+            self.wall_center = verts.mean(axis=0)
+            self.wall_key = key
+        return self.wall, self.wall_center
+
+    def seed_and_rays(self, verts, tris, bvh, center):
+        topology_key = (len(verts), _crc(tris))
+        key = (_crc(verts), topology_key, self.wall_key)
+        if key != self.rays_key:
+            if topology_key != self.topology_key:
+                self.topology = tis.topology(tris, len(verts)) if len(tris) else None
+                self.topology_key = topology_key
+            seed = tis.seed_surface(verts, tris, self.topology)
+            tis.check_outward(seed, center)
+            self.seed, self.rays = seed, tis.cast_rays(seed, bvh)
+            self.rays_key = key
+        return self.seed, self.rays
+
+
+cache = _Cache()
+
+
+# -- writing the results ---------------------------------------------------------------------
+
+def _corner_colours(me, vertex_thickness, polygon_inverted, top, loops=None, totals=None):
+    if loops is None:
+        loops, _starts = mesh_polygons(me)
+        totals = np.empty(len(me.polygons), np.int32)
+        me.polygons.foreach_get("loop_total", totals)
+    rgba = tis.linear_colours(vertex_thickness, top)[loops]
+    red = np.ones(4, np.float32)
+    red[:3] = tis.srgb_to_linear(np.array(tis.INVERTED_SRGB))
+    rgba[np.repeat(polygon_inverted, totals)] = red
+    set_colours(me, COLOUR_ATTRIBUTE, rgba)
+
+
+def write_tissue_attributes(me, thickness, reason, inverted, top, co=None, polygons=None):
+    """Point ``thickness`` and ``ft_reason`` for the 2N vertices, face ``prism_inverted`` on
+    the outer faces, the colour map with inverted prisms in red."""
+    f = len(inverted)
+    both = np.tile(thickness, 2).astype(np.float32)
+    set_attribute(me, "thickness", 'POINT', 'FLOAT', both)
+    if reason is not None:
+        set_attribute(me, "ft_reason", 'POINT', 'INT', np.tile(reason, 2).astype(np.int32))
+    flags = np.zeros(len(me.polygons), bool)
+    flags[:f] = inverted
+    set_attribute(me, "prism_inverted", 'FACE', 'BOOLEAN', flags)
+    red = flags.copy()
+    red[f:2 * f] = inverted
+    loops, totals = (None, None) if polygons is None else polygons
+    _corner_colours(me, both, red, top, loops, totals)
+    me["ft_scale_max"] = top
+    me["ft_shape_crc"] = str(_crc(mesh_vertices(me) if co is None else co))
+
+
+def write_face_attributes(face, thickness, triangle_inverted, top):
+    me = face.data
+    set_attribute(me, "thickness", 'POINT', 'FLOAT', thickness.astype(np.float32))
+    poly = np.empty(len(me.loop_triangles), np.int32)
+    me.loop_triangles.foreach_get("polygon_index", poly)
+    inverted = np.zeros(len(me.polygons), bool)
+    inverted[poly[triangle_inverted]] = True
+    _corner_colours(me, thickness, inverted, top)
+
+
+def show_colours(context):
+    """Solid mode shows the colour attribute in this screen's 3D viewports."""
+    screen = context.screen
+    if screen is None:
+        return
+    for area in screen.areas:
+        if area.type == 'VIEW_3D':
+            for space in area.spaces:
+                if space.type == 'VIEW_3D':
+                    space.shading.color_type = 'VERTEX'
+
+
+def edited_by_hand(me) -> bool:
+    """Whether the tissue's vertices moved since an operator last wrote them."""
+    stored = me.get("ft_shape_crc")
+    return stored is not None and stored != str(_crc(mesh_vertices(me)))
+
+
+@contextlib.contextmanager
+def object_mode(obj):
+    """Mesh data written in Edit Mode is lost on leaving it: step out, write, step back."""
+    editing = obj.mode == 'EDIT'
+    if editing:
+        bpy.ops.object.mode_set(mode='OBJECT')
+    try:
+        yield
+    finally:
+        if editing:
+            bpy.ops.object.mode_set(mode='EDIT')
+
+
+class FACETISSUE_OT_build_tissue(bpy.types.Operator):
+    """Extend every face triangle inward along the negative vertex normals to the
+    exo-surface: the prismatic tissue model, and the skin thickness on the face"""
+
+    bl_idname = "facetissue.build_tissue"
+    bl_label = "Build Tissue"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    max_thickness: FloatProperty(
+        name="Max Thickness", default=0.0, min=0.0, soft_max=0.05, subtype='DISTANCE',
+        unit='LENGTH', description="Thicker hits are rejected and filled from the neighbours "
+        "(0: no limit)")
+    fill: EnumProperty(name="Fill", items=FILL_ITEMS, default='WEIGHTED',
+                       description="How rejected vertices take their thickness from their "
+                       "neighbours")
+    problem_group: StringProperty(
+        name="Problem Group", default="FT Problem",
+        description="Vertex group of the face whose vertices cast no ray and are filled from "
+        "their neighbours")
+
+    @classmethod
+    def poll(cls, context):
+        s = context.scene.facetissue
+        if s.face is None or s.exo_surface is None:
+            cls.poll_message_set("Set the face and the exo-surface first")
+            return False
+        return True
+
+    @reports_errors
+    def execute(self, context):
+        s = context.scene.facetissue
+        face, wall = face_and_wall(context)
+        verts, tris = face_arrays(face)
+        bvh, center = cache.wall_tree(wall)
+        seed, rays = cache.seed_and_rays(verts, tris, bvh, center)
+        user = get_attribute(face.data, USER_ATTRIBUTE, 'POINT')
+        problem = problem_vertices(face, self.problem_group)
+        model = tis.build(seed, rays, max_thickness=self.max_thickness, fill=self.fill,
+                          problem=problem, user=user)
+        if face.mode == 'EDIT':
+            bpy.ops.object.mode_set(mode='OBJECT')
+        kept = self._write(context, model)
+        top = tis.colour_scale_max(model.thickness.values)
+        write_face_attributes(face, model.thickness.values, model.inverted, top)
+        show_colours(context)
+        s.tissue_report = model.summary
+        if kept:
+            self.report({'WARNING'}, f"{model.summary}. The tissue had been edited by hand: "
+                        f"those edits are kept in the mesh '{kept}'")
+        else:
+            self.report({'INFO'}, model.summary)
+        return {'FINISHED'}
+
+    def _write(self, context, model) -> str | None:
+        s = context.scene.facetissue
+        seed = model.seed
+        loops, starts = tis.tissue_polygons(seed.n, seed.triangles, seed.topology.boundary)
+        co = np.concatenate([seed.vertices, model.inner]).astype(np.float32)
+        me = mesh_from_polygons(TISSUE_NAME, co, loops, starts)
+        me["ft_prisms"] = len(seed.triangles)
+        top = tis.colour_scale_max(model.thickness.values)
+        totals = np.diff(np.append(starts, len(loops)))
+        write_tissue_attributes(me, model.thickness.values, model.thickness.reason,
+                                model.inverted, top, co, (loops, totals))
+        s.tissue_scale_max = top
+        obj = s.tissue
+        kept = None
+        if obj is not None and obj.type == 'MESH':
+            if obj.mode == 'EDIT':
+                bpy.ops.object.mode_set(mode='OBJECT')
+            old = obj.data
+            obj.data = me
+            if edited_by_hand(old):
+                old.name = f"{obj.name} (edited by hand)"
+                old.use_fake_user = True
+                kept = old.name
+            elif old.users == 0:
+                bpy.data.meshes.remove(old)
+        else:
+            obj = bpy.data.objects.new(TISSUE_NAME, me)
+            collection = (s.face.users_collection[0] if s.face.users_collection
+                          else context.scene.collection)
+            collection.objects.link(obj)
+            s.tissue = obj
+        return kept
+
+
+def tissue_object(context):
+    s = context.scene.facetissue
+    if s.tissue is None or s.tissue.type != 'MESH':
+        raise FaceTissueError("no tissue set: build it first (Tissue panel)")
+    return s.tissue
+
+
+def read_tissue(obj):
+    """The prisms as the tissue mesh has them now (the artist's edits included)."""
+    if obj.mode == 'EDIT':
+        obj.update_from_editmode()
+    me = obj.data
+    loops, starts = mesh_polygons(me)
+    return tis.read_prisms(_world(obj, mesh_vertices(me)), loops, starts,
+                           int(me.get("ft_prisms", 0)))
+
+
+def select_prisms(me, triangles, inverted):
+    """Select the inverted prisms' vertices (and what lies between them), nothing else."""
+    import bmesh
+
+    # bpy 5.0 crashes writing edge selection on a mesh built by foreach_set until a bmesh
+    # round trip has given it its selection layers.
+    bm = bmesh.new()
+    bm.from_mesh(me)
+    bm.to_mesh(me)
+    bm.free()
+    n = len(me.vertices) // 2
+    vsel = np.zeros(len(me.vertices), bool)
+    corners = triangles[inverted].ravel()
+    vsel[corners] = vsel[corners + n] = True
+    me.vertices.foreach_set("select", vsel)
+    edges = np.empty(len(me.edges) * 2, np.int32)
+    me.edges.foreach_get("vertices", edges)
+    me.edges.foreach_set("select", vsel[edges.reshape(-1, 2)].all(axis=1))
+    loops, starts = mesh_polygons(me)
+    totals = np.diff(np.append(starts, len(loops)))
+    psel = np.minimum.reduceat(vsel[loops], starts) if len(starts) else np.zeros(0, bool)
+    me.polygons.foreach_set("select", psel.astype(bool) & (totals > 0))
+
+
+def _local_to_world(obj, world_points):
+    inv = np.linalg.inv(np.array(obj.matrix_world))
+    return world_points @ inv[:3, :3].T + inv[:3, 3]
+
+
+def update_tissue(obj, outer, inner, triangles, move_inner=True):
+    """Write inner points back (when they moved), recompute thickness and inversion,
+    redraw the colours."""
+    me = obj.data
+    if move_inner:
+        co = mesh_vertices(me).astype(np.float64)
+        co[len(outer):] = _local_to_world(obj, inner)
+        me.vertices.foreach_set("co", co.astype(np.float32).ravel())
+        me.update()
+    thickness = np.linalg.norm(outer - inner, axis=1)
+    inverted = tis.inverted_prisms(outer, inner, triangles)
+    crc = me.get("ft_shape_crc")
+    write_tissue_attributes(me, thickness, None, inverted, float(me.get("ft_scale_max", 0.0))
+                            or tis.colour_scale_max(thickness))
+    if not move_inner and crc is not None:
+        me["ft_shape_crc"] = crc  # checking is not an operator's edit
+    return thickness, inverted
+
+
+def refresh_face(context, thickness, inverted):
+    """The face shows what the tissue has now, while it is still the tissue's face."""
+    s = context.scene.facetissue
+    face = s.face
+    if face is None or face.mode == 'EDIT' or len(face.data.vertices) != len(thickness):
+        return
+    face.data.calc_loop_triangles()
+    if len(face.data.loop_triangles) != len(inverted):
+        return
+    write_face_attributes(face, thickness, inverted, s.tissue_scale_max)
+
+
+class FACETISSUE_OT_check_prisms(bpy.types.Operator):
+    """Find the inverted prisms from the tissue's vertices as they are now, select their
+    vertices and colour them red: move inner vertices in Edit Mode, then check again"""
+
+    bl_idname = "facetissue.check_prisms"
+    bl_label = "Check Prisms"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @reports_errors
+    def execute(self, context):
+        obj = tissue_object(context)
+        outer, inner, tris = read_tissue(obj)
+        with object_mode(obj):
+            thickness, inverted = update_tissue(obj, outer, inner, tris, move_inner=False)
+            select_prisms(obj.data, tris, inverted)
+        refresh_face(context, thickness, inverted)
+        count = int(inverted.sum())
+        s = context.scene.facetissue
+        s.tissue_report = (f"{count} of {len(tris):,} prisms inverted, thickness "
+                           f"{thickness.min() * 1000:.1f}-{thickness.max() * 1000:.1f} mm")
+        self.report({'WARNING'} if count else {'INFO'}, s.tissue_report
+                    + (": their vertices are selected" if count else ""))
+        return {'FINISHED'}
+
+
+class FACETISSUE_OT_fix_inverted(bpy.types.Operator):
+    """Fix the inverted prisms by moving inner points"""
+
+    bl_idname = "facetissue.fix_inverted"
+    bl_label = "Fix Inverted Prisms"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    method: EnumProperty(name="Method", items=FIX_ITEMS, default='LOCAL')
+
+    @reports_errors
+    def execute(self, context):
+        obj = tissue_object(context)
+        outer, inner, tris = read_tissue(obj)
+        if self.method == 'SCALE':
+            fix = tis.fix_by_scaling(outer, inner, tris)
+        else:
+            project, on_wall = self._wall_projection(context, inner)
+            fix = tis.fix_locally(outer, inner, tris, project, on_wall)
+        with object_mode(obj):
+            thickness, inverted = update_tissue(obj, outer, fix.inner, tris)
+        refresh_face(context, thickness, inverted)
+        context.scene.facetissue.tissue_report = fix.summary
+        self.report({'WARNING'} if fix.after else {'INFO'}, fix.summary)
+        return {'FINISHED'}
+
+    @staticmethod
+    def _wall_projection(context, inner):
+        """Nearest points on the exo-surface for inner points that lie on it now."""
+        wall = context.scene.facetissue.exo_surface
+        if wall is None or wall.type != 'MESH':
+            return None, None
+        bvh, _center = cache.wall_tree(wall)
+        find = bvh.find_nearest
+
+        def project(points):
+            return np.array([find(p)[0] for p in points.tolist()], np.float64)
+
+        on_wall = np.linalg.norm(project(inner) - inner, axis=1) < 1e-5
+        return project, on_wall
+
+
+class FACETISSUE_OT_set_thickness(bpy.types.Operator):
+    """Set the skin thickness of the face's selected vertices by hand (0 clears it): the
+    build then uses it instead of the ray (nose tip, eyelids, ...)"""
+
+    bl_idname = "facetissue.set_thickness"
+    bl_label = "Set Thickness"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    value: FloatProperty(name="Thickness", default=0.005, min=0.0, soft_max=0.05,
+                         subtype='DISTANCE', unit='LENGTH',
+                         description="Skin thickness for the selected vertices (0 clears)")
+
+    @classmethod
+    def poll(cls, context):
+        face = context.scene.facetissue.face
+        if face is None or face.mode != 'EDIT':
+            cls.poll_message_set("Select the face's vertices in Edit Mode")
+            return False
+        return True
+
+    @reports_errors
+    def execute(self, context):
+        face = context.scene.facetissue.face
+        with object_mode(face):
+            me = face.data
+            sel = np.zeros(len(me.vertices), bool)
+            me.vertices.foreach_get("select", sel)
+            if not sel.any():
+                raise FaceTissueError(f"no vertex of {face.name} is selected")
+            values = get_attribute(me, USER_ATTRIBUTE, 'POINT')
+            if values is None:
+                values = np.zeros(len(me.vertices), np.float32)
+            values[sel] = self.value
+            set_attribute(me, USER_ATTRIBUTE, 'POINT', 'FLOAT', values)
+        what = f"{self.value * 1000:.1f} mm" if self.value > 0 else "cleared"
+        self.report({'INFO'}, f"thickness {what} on {int(sel.sum())} vertices of {face.name}")
+        return {'FINISHED'}
+
+
+classes = (FACETISSUE_OT_build_tissue, FACETISSUE_OT_check_prisms, FACETISSUE_OT_fix_inverted,
+           FACETISSUE_OT_set_thickness)

@@ -1,0 +1,69 @@
+"""Step 4, Tissue: build the prisms, set thickness by hand, find and fix inverted prisms."""
+
+import bpy
+
+from ..operators.properties import SWATCHES
+from .sidebar import SidebarPanel
+
+
+class FACETISSUE_PT_tissue(SidebarPanel, bpy.types.Panel):
+    bl_label = "4 Tissue"
+    bl_idname = "FACETISSUE_PT_tissue"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        s = context.scene.facetissue
+        layout.prop(s, "face", text="Face (Seed)")
+        layout.prop(s, "exo_surface", text="Wall (Exo-surface)")
+        layout.prop(s, "max_thickness")
+        layout.prop(s, "tissue_fill")
+        if s.face is not None:
+            layout.prop_search(s, "problem_group", s.face, "vertex_groups")
+        missing = [name for name, obj in (("face", s.face), ("exo-surface", s.exo_surface))
+                   if obj is None]
+        col = layout.column()
+        col.enabled = not missing
+        op = col.operator("facetissue.build_tissue", icon='MOD_SOLIDIFY',
+                          text="Build Tissue" if not missing
+                          else f"Build Tissue (set the {' and '.join(missing)})")
+        op.max_thickness = s.max_thickness
+        op.fill = s.tissue_fill
+        op.problem_group = s.problem_group
+
+        box = layout.box()
+        box.label(text="Thickness by hand (face in Edit Mode)", icon='EDITMODE_HLT')
+        row = box.row(align=True)
+        row.prop(s, "user_thickness", text="")
+        row.operator("facetissue.set_thickness", text="Set").value = s.user_thickness
+        row.operator("facetissue.set_thickness", text="Clear").value = 0.0
+
+        layout.prop(s, "tissue", text="Tissue")
+        col = layout.column()
+        col.enabled = s.tissue is not None
+        col.operator("facetissue.check_prisms", icon='VIEWZOOM')
+        row = col.row(align=True)
+        row.prop(s, "fix_method", expand=True)
+        col.operator("facetissue.fix_inverted", icon='MODIFIER').method = s.fix_method
+        if s.tissue_report:
+            layout.label(text=s.tissue_report, icon='INFO')
+        if s.tissue is not None:
+            self.draw_scale(layout, s)
+
+    @staticmethod
+    def draw_scale(layout, s):
+        col = layout.column(align=True)
+        col.label(text="Thickness (Solid mode, Attribute colour):")
+        row = col.row(align=True)
+        for i in range(SWATCHES):
+            row.prop(s, f"swatch_{i}", text="")
+        row = col.row()
+        top = s.tissue_scale_max * 1000
+        row.label(text="0 mm")
+        row.label(text=f"{top / 2:.0f}")
+        row.label(text=f"{top:.0f} mm")
+        col.label(text="Red: inverted prism", icon='ERROR')
+
+
+classes = (FACETISSUE_PT_tissue,)

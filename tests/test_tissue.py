@@ -1,0 +1,217 @@
+"""Section 5 in numpy: rays, rules, filling, prisms, inversion and its fixes."""
+
+import numpy as np
+import pytest
+from conftest import core
+from shapes import box_wall, flat_face, grid, plane_wall, ridge_face
+
+MM = 1e-3
+
+
+def bvh(vertices, triangles):
+    from mathutils.bvhtree import BVHTree
+
+    return BVHTree.FromPolygons(np.asarray(vertices).tolist(), np.asarray(triangles).tolist())
+
+
+def build(face, wall, **rules):
+    t = core.tissue
+    seed = t.seed_surface(*face)
+    return t.build(seed, t.cast_rays(seed, bvh(*wall)), **rules)
+
+
+@pytest.fixture(scope="module")
+def phantom_case(phantom, phantom_import):
+    """The phantom's CT skin in front (the face) and its analytic outer skull (the wall)."""
+    wv, wt = core.phantom.ellipsoid_mesh(phantom.skull_centre, phantom.skull_outer, 256, 128)
+    sv, sf = phantom_import.skin.vertices.astype(np.float64), phantom_import.skin.faces
+    front = sf[(sv[sf][:, :, 1] < -0.04).all(axis=1)]
+    used = np.unique(front)
+    remap = np.full(len(sv), -1)
+    remap[used] = np.arange(len(used))
+    return (sv[used], remap[front]), (wv * MM, wt)
+
+
+def test_thickness_matches_the_exact_ray_ellipsoid_distance(phantom, phantom_case):
+    face, wall = phantom_case
+    model = build(face, wall)
+    seed = model.seed
+    exact = phantom.tissue_thickness(seed.vertices, -seed.normals)
+    hit = model.thickness.reason == core.tissue.HIT
+    assert hit.mean() > 0.95
+    err = np.abs(model.thickness.values - exact)[hit] / MM
+    print(f"thickness error: median {np.median(err):.4f} mm, 95% {np.percentile(err, 95):.4f}"
+          f" mm over {hit.sum()} vertices")
+    assert np.median(err) < 0.1 and np.percentile(err, 95) < 0.3
+    # The phantom's tissue is 10-40 mm; filled vertices sit in that range too.
+    assert 0.009 < model.thickness.values.min() and model.thickness.values.max() < 0.045
+
+
+def test_every_rule_gives_its_reason():
+    t = core.tissue
+    verts, tris = flat_face(n=11, half=0.02, z=0.01)
+    wall_v, wall_t = box_wall(half=(0.015, 0.2, 0.05), centre=(0.0, 0.0, -0.05))
+    # Columns past x = 15 mm miss the box: no hit. Lift the middle row high: too thick.
+    verts = verts.copy()
+    x, y = verts[:, 0], verts[:, 1]
+    high = (np.abs(y) < 1e-9) & (np.abs(x) < 0.005)
+    verts[high, 2] = 0.01  # stays flat (no tilt) so the pillars stay vertical
+    seed = t.seed_surface(verts, tris)
+    rays = t.cast_rays(seed, bvh(wall_v, wall_t))
+    n = seed.n
+    problem = np.zeros(n, bool)
+    problem[(np.abs(x + 0.012) < 1e-9) & (np.abs(y + 0.012) < 1e-9)] = True
+    user = np.zeros(n)
+    user_vertex = np.flatnonzero((np.abs(x) < 1e-9) & (np.abs(y - 0.016) < 1e-9))
+    user[user_vertex] = 0.004
+    # Make one vertex too thick by setting a maximum between it and the others.
+    inside = np.abs(x) <= 0.015
+    model = t.build(seed, rays, max_thickness=0.0, problem=problem, user=user)
+    r = model.thickness.reason
+    assert (r[~inside] == t.NO_HIT + t.FILLED).all()
+    assert (r[problem] == t.PROBLEM + t.FILLED).all()
+    assert r[user_vertex] == t.USER and model.thickness.values[user_vertex] == pytest.approx(0.004)
+    hits = inside & ~problem & (user == 0)
+    assert (r[hits] == t.HIT).all()
+    np.testing.assert_allclose(model.thickness.values[hits], 0.01, atol=1e-6)
+    # Filled from neighbours: between the hits' 10 mm and the user's 4 mm.
+    filled = r >= t.FILLED
+    assert ((model.thickness.values[filled] >= 0.004 - 1e-9)
+            & (model.thickness.values[filled] <= 0.01 + 1e-9)).all()
+
+
+def test_max_thickness_rejects_and_nothing_thicker_remains():
+    t = core.tissue
+    verts, tris = ridge_face(slope=0.3)
+    model = build((verts, tris), plane_wall(), max_thickness=0.02, fill="UNIFORM")
+    r = model.thickness.reason
+    assert (r == t.TOO_THICK + t.FILLED).sum() > 50
+    assert model.thickness.values.max() <= 0.02 + 1e-12
+    user = np.full(len(verts), 0.05)  # the artist asks for more than the maximum: capped
+    capped = build((verts, tris), plane_wall(), max_thickness=0.02, user=user)
+    assert capped.thickness.capped == len(verts) and capped.thickness.values.max() <= 0.02
+
+
+def test_back_of_the_wall_is_rejected():
+    t = core.tissue
+    verts, tris = flat_face(n=9, half=0.01, z=-0.02)  # inside the box: the ray meets its back
+    wall = box_wall(half=(0.2, 0.2, 0.05), centre=(0.0, 0.0, -0.05))
+    seed = t.seed_surface(verts, tris)
+    rays = t.cast_rays(seed, bvh(*wall))
+    assert rays.back_facing.all()
+    with pytest.raises(core.errors.FaceTissueError, match="no ray from the face"):
+        t.thickness_from_rays(seed, rays)
+
+
+def test_weighted_fill_does_not_leak_across_a_crease():
+    """A vertex just past a 90-degree fold, rejected: its side is 30 mm, the other 10 mm."""
+    t = core.tissue
+    x, y, tris = grid(9, 9, -0.008, 0.008, -0.008, 0.008)
+    verts = np.stack([np.minimum(x, 0.0), y, -np.maximum(x, 0.0)], 1)  # right half bent down
+    seed = t.seed_surface(verts, tris)
+    values = np.where(x <= 1e-9, 0.01, 0.03)
+    bad = np.zeros(seed.n, bool)
+    target = int(np.flatnonzero((np.abs(x - 0.002) < 1e-9) & (np.abs(y) < 1e-9))[0])
+    bad[target] = True
+    uniform, _ = t.fill_from_neighbours(seed, values, bad, "UNIFORM")
+    weighted, _ = t.fill_from_neighbours(seed, values, bad, "WEIGHTED")
+    nb = seed.neighbours(target)
+    assert uniform[target] == pytest.approx(values[nb].mean())
+    assert uniform[target] < weighted[target] < 0.03
+    assert 0.03 - weighted[target] < 0.5 * (0.03 - uniform[target])
+    with pytest.raises(core.errors.FaceTissueError, match="unknown fill"):
+        t.fill_weights(seed, "NEAREST")
+
+
+def test_fill_runs_least_bad_first_until_none_remain():
+    t = core.tissue
+    verts, tris = flat_face(n=15)
+    seed = t.seed_surface(verts, tris)
+    values = np.full(seed.n, 0.01)
+    bad = np.linalg.norm(verts[:, :2], axis=1) < 0.012  # a hole in the middle
+    values[bad] = np.nan
+    out, unreached = t.fill_from_neighbours(seed, values, bad, "UNIFORM")
+    assert not unreached.any() and np.allclose(out, 0.01)
+    # A piece of face with no good vertex is reported, not left at zero.
+    rays = t.RayHits(np.where(bad, np.inf, 0.01), np.zeros(seed.n, bool))
+    th = t.thickness_from_rays(seed, rays)
+    assert th.no_source == 0 and (th.reason[bad] == t.NO_HIT + t.FILLED).all()
+
+
+def test_corner_jacobians_and_inversion():
+    t = core.tissue
+    outer = np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1.0]])
+    inner = outer - [0, 0, 1]
+    tri = np.array([[0, 1, 2]])
+    j = t.corner_jacobians(outer, inner, tri)
+    np.testing.assert_allclose(j, 1.0)  # unit right prism: |e1 x e2| * height
+    assert not t.inverted_prisms(outer, inner, tri).any()
+    crossed = inner.copy()
+    crossed[0] = [1.5, 0.2, 0.0]  # the first pillar leans past the second: inner flips
+    assert t.inverted_prisms(outer, crossed, tri).all()
+    assert t.inverted_prisms(outer, outer, tri).all()  # zero thickness: zero Jacobians
+
+
+def test_local_fix_keeps_the_thickness_where_scaling_thins_it():
+    t = core.tissue
+    verts, tris = ridge_face(slope=0.3)
+    model = build((verts, tris), plane_wall())
+    before = int(model.inverted.sum())
+    assert before > 20
+    scale = t.fix_by_scaling(verts, model.inner, tris)
+    assert scale.after == 0 and scale.scale < 0.5
+    assert scale.mean_after < 0.5 * scale.mean_before
+
+    def on_plane(p):
+        q = p.copy()
+        q[:, 2] = 0.0
+        return q
+
+    local = t.fix_locally(verts, model.inner, tris, on_plane)
+    print(f"ridge: {before} inverted; SCALE x{scale.scale:.3f} mean "
+          f"{scale.mean_after / MM:.2f} mm; LOCAL mean {local.mean_after / MM:.2f} mm "
+          f"of {local.mean_before / MM:.2f}")
+    assert local.after == 0
+    assert abs(local.mean_after / local.mean_before - 1) < 0.05
+    np.testing.assert_allclose(local.inner[:, 2], 0.0, atol=1e-6)  # still on the wall
+    moved = np.linalg.norm(local.inner - model.inner, axis=1) > 0
+    assert moved.sum() < len(verts)  # only a region around the crest
+
+
+def test_tissue_mesh_layout_is_closed_and_readable(phantom_case):
+    t = core.tissue
+    verts, tris = ridge_face()
+    model = build((verts, tris), plane_wall())
+    n, f = len(verts), len(tris)
+    loops, starts = t.tissue_polygons(n, tris)
+    np.testing.assert_array_equal(loops[:3 * f].reshape(-1, 3), tris)
+    sizes = np.diff(np.append(starts, len(loops)))
+    assert (sizes[:2 * f] == 3).all() and (sizes[2 * f:] == 4).all()
+    # Closed and consistently oriented: every directed edge once, its reverse once.
+    edges = []
+    for s, k in zip(starts, sizes):
+        poly = loops[s:s + k]
+        edges += list(zip(poly, np.roll(poly, -1)))
+    edges = set(map(tuple, edges))
+    assert len(edges) == sum(sizes) and all((b, a) in edges for a, b in edges)
+    allv = np.concatenate([verts, model.inner])
+    outer, inner, tri = t.read_prisms(allv, loops, starts, f)
+    np.testing.assert_array_equal(tri, tris)
+    np.testing.assert_allclose(inner, model.inner)
+    with pytest.raises(core.errors.FaceTissueError, match="prism layout"):
+        t.read_prisms(allv[:-1], loops, starts, f)
+
+
+def test_bad_faces_are_refused():
+    t = core.tissue
+    err = core.errors.FaceTissueError
+    with pytest.raises(err, match="no polygons"):
+        t.seed_surface(np.zeros((3, 3)), np.zeros((0, 3), int))
+    verts, tris = flat_face()
+    seed = t.seed_surface(verts, tris[:, ::-1])
+    with pytest.raises(err, match="point inward"):
+        t.check_outward(seed, np.array([0.0, 0.0, -0.05]))
+    far = plane_wall()[0] + [1.0, 0, 0]
+    seed = t.seed_surface(verts, tris)
+    with pytest.raises(err, match="no ray from the face"):
+        t.thickness_from_rays(seed, t.cast_rays(seed, bvh(far, plane_wall()[1])))
