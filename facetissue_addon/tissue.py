@@ -13,6 +13,7 @@ pointing out of the face (away from the skull).
 
 import gc
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 
@@ -122,21 +123,20 @@ def cast_rays(seed: SeedSurface, bvh) -> RayHits:
     """
     origins = seed.vertices.tolist()
     directions = (-seed.normals).tolist()
-    ray_cast = bvh.ray_cast
     # The hits are tuples the garbage collector would scan again and again as they pile up.
     collecting = gc.isenabled()
     gc.disable()
     try:
-        hits = [ray_cast(o, d) for o, d in zip(origins, directions)]
+        hits = list(map(bvh.ray_cast, origins, directions))
+        distance = np.array(list(map(itemgetter(3), hits)), np.float64)  # None: nan
+        hit = ~np.isnan(distance)
+        normals = np.zeros((len(hits), 3))
+        normals[hit] = np.fromiter((c for h in hits if h[1] is not None for c in h[1]),
+                                   np.float64, 3 * int(hit.sum())).reshape(-1, 3)
     finally:
         if collecting:
             gc.enable()
-    inf = np.inf
-    distance = np.fromiter((inf if h[3] is None else h[3] for h in hits), np.float64, len(hits))
-    hit = np.isfinite(distance)
-    normals = np.zeros((len(hits), 3))
-    normals[hit] = np.fromiter((c for h in hits if h[1] is not None for c in h[1]),
-                               np.float64, 3 * int(hit.sum())).reshape(-1, 3)
+    distance[~hit] = np.inf
     back = hit & (np.einsum("ij,ij->i", normals, -seed.normals) >= 0)
     undefined = np.linalg.norm(seed.normals, axis=1) == 0  # a vertex of no triangle
     distance[undefined] = np.inf
@@ -397,7 +397,7 @@ def fix_by_scaling(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) 
 
 def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
                 project=None, on_wall: np.ndarray | None = None, rings: int = 12,
-                iterations: int = 200) -> Fix:
+                iterations: int = 200, shortest: float = 0.0) -> Fix:
     """Fix inverted prisms without thinning the tissue as a whole.
 
     Only the inner points of inverted prisms and of a few rings around them move:
@@ -457,18 +457,54 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         # Smoothing can make a strongly curved region worse; never keep that.
         inner = best.copy()
         region[triangles[remaining()].ravel()] = True
-    # Last resort for what is left: pillars straightened along the vertex normals and
-    # shortened, 10% at a time, on those prisms' vertices only.
-    normals = vertex_normals(outer, triangles)
+    # What is left: first the pillars of those prisms turned, keeping their length, to the
+    # mean normal of the inverted face triangles around each vertex (a prism whose inner
+    # triangle is its face triangle moved along its own normal is never inverted), kept
+    # if that helps; then shortened 10% at a time, down to ``shortest`` of their length.
+    # The rest is the artist's (check_prisms selects it).
     inv = remaining()
-    for k in range(40):
-        if not inv.any():
-            break
-        shrink = np.zeros(n, bool)
-        shrink[triangles[inv].ravel()] = True
-        length = _pillar_lengths(outer[shrink], inner[shrink]) * (1.0 if k == 0 else 0.9)
-        inner[shrink] = outer[shrink] - normals[shrink] * length[:, None]
+    if inv.any():
+        p = outer[triangles]
+        face_n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-30)
+        w = np.where(inv, 1.0, 0.0)[:, None] * face_n
+        direction = np.zeros((n, 3))
+        for k in range(3):
+            for c in range(3):
+                direction[:, c] += np.bincount(triangles[:, k], w[:, c], n)
+        turn = np.linalg.norm(direction, axis=1) > 1e-12
+        direction[turn] /= np.linalg.norm(direction[turn], axis=1, keepdims=True)
+        turned = inner.copy()
+        length = _pillar_lengths(outer[turn], inner[turn])
+        turned[turn] = outer[turn] - direction[turn] * length[:, None]
+        if (inverted_prisms(outer, turned, triangles) & ~unfixable).sum() < inv.sum():
+            inner = turned
         inv = remaining()
+    original = _pillar_lengths(outer, inner)
+    steps = int(np.ceil(np.log(max(shortest, 1e-3)) / np.log(0.9)))
+    normals = None
+    for straighten in (False, True):
+        if straighten and inv.any():
+            # Face corners that still point the wrong way: no shortening mends those, a
+            # pillar along the vertex normal does (unless the face folds there).
+            normals = vertex_normals(outer, triangles)
+            wrong = corner_jacobians(outer, inner, triangles)[:, :3] <= 0
+            turn = np.zeros(n, bool)
+            turn[triangles[inv][wrong[inv]]] = True
+            length = _pillar_lengths(outer[turn], inner[turn])
+            inner[turn] = outer[turn] - normals[turn] * length[:, None]
+            inv = remaining()
+        for _ in range(steps):
+            if not inv.any():
+                break
+            shrink = np.zeros(n, bool)
+            shrink[triangles[inv].ravel()] = True
+            length = np.maximum(_pillar_lengths(outer[shrink], inner[shrink]) * 0.9,
+                                shortest * original[shrink])
+            pillar = outer[shrink] - inner[shrink]
+            pillar /= np.maximum(np.linalg.norm(pillar, axis=1, keepdims=True), 1e-30)
+            inner[shrink] = outer[shrink] - pillar * length[:, None]
+            inv = remaining()
     return Fix(inner, int(before.sum()), int(inverted_prisms(outer, inner, triangles).sum()),
                mean, float(_pillar_lengths(outer, inner).mean()), 1.0, int(unfixable.sum()))
 

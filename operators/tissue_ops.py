@@ -105,14 +105,15 @@ class _Cache:
 
     def clear(self):
         self.wall_key = self.wall = self.wall_center = None
-        self.topology_key = self.topology = None
+        self.topology_key = self.topology = self.face_polygons = None
         self.rays_key = self.seed = self.rays = None
 
     def wall_tree(self, obj):
         me = obj.data
-        verts = _world(obj, mesh_vertices(me))
-        key = (obj.name, len(me.polygons), _crc(verts))
+        local = mesh_vertices(me)
+        key = (obj.name, len(me.polygons), _crc(local, np.array(obj.matrix_world)))
         if key != self.wall_key:
+            verts = _world(obj, local)
             tris = mesh_triangles(me)
             if len(tris) == 0:
                 raise FaceTissueError(f"{obj.name} has no polygons to cast rays against")
@@ -121,6 +122,12 @@ class _Cache:
             self.wall_key = key
         return self.wall, self.wall_center
 
+    def face_loops(self, me):
+        """The face's polygon loops, kept with its topology."""
+        if self.face_polygons is None or len(self.face_polygons[0]) != len(me.loops):
+            self.face_polygons = polygon_loops(me)
+        return self.face_polygons
+
     def seed_and_rays(self, verts, tris, bvh, center):
         topology_key = (len(verts), _crc(tris))
         key = (_crc(verts), topology_key, self.wall_key)
@@ -128,6 +135,7 @@ class _Cache:
             if topology_key != self.topology_key:
                 self.topology = tis.topology(tris, len(verts)) if len(tris) else None
                 self.topology_key = topology_key
+                self.face_polygons = None
             seed = tis.seed_surface(verts, tris, self.topology)
             tis.check_outward(seed, center)
             self.seed, self.rays = seed, tis.cast_rays(seed, bvh)
@@ -142,9 +150,7 @@ cache = _Cache()
 
 def _corner_colours(me, vertex_thickness, polygon_inverted, top, loops=None, totals=None):
     if loops is None:
-        loops, _starts = mesh_polygons(me)
-        totals = np.empty(len(me.polygons), np.int32)
-        me.polygons.foreach_get("loop_total", totals)
+        loops, totals = polygon_loops(me)
     rgba = tis.linear_colours(vertex_thickness, top)[loops]
     red = np.ones(4, np.float32)
     red[:3] = tis.srgb_to_linear(np.array(tis.INVERTED_SRGB))
@@ -171,14 +177,23 @@ def write_tissue_attributes(me, thickness, reason, inverted, top, co=None, polyg
     me["ft_shape_crc"] = str(_crc(mesh_vertices(me) if co is None else co))
 
 
-def write_face_attributes(face, thickness, triangle_inverted, top):
+def polygon_loops(me):
+    """(loops' vertex indices, loop count per polygon)."""
+    loops, _starts = mesh_polygons(me)
+    totals = np.empty(len(me.polygons), np.int32)
+    me.polygons.foreach_get("loop_total", totals)
+    return loops, totals
+
+
+def write_face_attributes(face, thickness, triangle_inverted, top, polygons=None):
     me = face.data
     set_attribute(me, "thickness", 'POINT', 'FLOAT', thickness.astype(np.float32))
     poly = np.empty(len(me.loop_triangles), np.int32)
     me.loop_triangles.foreach_get("polygon_index", poly)
     inverted = np.zeros(len(me.polygons), bool)
     inverted[poly[triangle_inverted]] = True
-    _corner_colours(me, thickness, inverted, top)
+    loops, totals = polygon_loops(me) if polygons is None else polygons
+    _corner_colours(me, thickness, inverted, top, loops, totals)
 
 
 def show_colours(context):
@@ -255,7 +270,8 @@ class FACETISSUE_OT_build_tissue(bpy.types.Operator):
             bpy.ops.object.mode_set(mode='OBJECT')
         kept = self._write(context, model)
         top = tis.colour_scale_max(model.thickness.values)
-        write_face_attributes(face, model.thickness.values, model.inverted, top)
+        write_face_attributes(face, model.thickness.values, model.inverted, top,
+                              cache.face_loops(face.data))
         show_colours(context)
         s.tissue_report = model.summary
         if kept:
@@ -266,25 +282,41 @@ class FACETISSUE_OT_build_tissue(bpy.types.Operator):
         return {'FINISHED'}
 
     def _write(self, context, model) -> str | None:
+        """The tissue object's new data; returns the name of a hand-edited mesh kept aside."""
         s = context.scene.facetissue
         seed = model.seed
-        loops, starts = tis.tissue_polygons(seed.n, seed.triangles, seed.topology.boundary)
         co = np.concatenate([seed.vertices, model.inner]).astype(np.float32)
+        layout = str(_crc(seed.triangles))
+        top = tis.colour_scale_max(model.thickness.values)
+        s.tissue_scale_max = top
+        obj = s.tissue if s.tissue is not None and s.tissue.type == 'MESH' else None
+        old = obj.data if obj is not None else None
+        if obj is not None and obj.mode == 'EDIT':
+            bpy.ops.object.mode_set(mode='OBJECT')
+        edited = old is not None and edited_by_hand(old)
+        if (old is not None and not edited and old.get("ft_layout") == layout
+                and len(old.vertices) == len(co) and old.users == 1):
+            # Same prisms, new thickness (the redo panel's slider): rewrite in place.
+            old.vertices.foreach_set("co", co.ravel())
+            old.update()
+            loops, starts = tis.tissue_polygons(seed.n, seed.triangles, seed.topology.boundary)
+            totals = np.diff(np.append(starts, len(loops)))
+            write_tissue_attributes(old, model.thickness.values, model.thickness.reason,
+                                    model.inverted, top, co, (loops, totals))
+            obj.matrix_world.identity()
+            return None
+        loops, starts = tis.tissue_polygons(seed.n, seed.triangles, seed.topology.boundary)
         me = mesh_from_polygons(TISSUE_NAME, co, loops, starts)
         me["ft_prisms"] = len(seed.triangles)
-        top = tis.colour_scale_max(model.thickness.values)
+        me["ft_layout"] = layout
         totals = np.diff(np.append(starts, len(loops)))
         write_tissue_attributes(me, model.thickness.values, model.thickness.reason,
                                 model.inverted, top, co, (loops, totals))
-        s.tissue_scale_max = top
-        obj = s.tissue
         kept = None
-        if obj is not None and obj.type == 'MESH':
-            if obj.mode == 'EDIT':
-                bpy.ops.object.mode_set(mode='OBJECT')
-            old = obj.data
+        if obj is not None:
             obj.data = me
-            if edited_by_hand(old):
+            obj.matrix_world.identity()  # the prisms are written in world space
+            if edited:
                 old.name = f"{obj.name} (edited by hand)"
                 old.use_fake_user = True
                 kept = old.name
@@ -409,6 +441,10 @@ class FACETISSUE_OT_fix_inverted(bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     method: EnumProperty(name="Method", items=FIX_ITEMS, default='LOCAL')
+    shortest: FloatProperty(
+        name="Shortest", default=0.0, min=0.0, max=1.0, subtype='FACTOR',
+        description="LOCAL: pillars that relaxing cannot fix are shortened down to this "
+        "fraction of their length at most (1: never; what is left stays for fixing by hand)")
 
     @reports_errors
     def execute(self, context):
@@ -418,7 +454,7 @@ class FACETISSUE_OT_fix_inverted(bpy.types.Operator):
             fix = tis.fix_by_scaling(outer, inner, tris)
         else:
             project, on_wall = self._wall_projection(context, inner)
-            fix = tis.fix_locally(outer, inner, tris, project, on_wall)
+            fix = tis.fix_locally(outer, inner, tris, project, on_wall, shortest=self.shortest)
         with object_mode(obj):
             thickness, inverted = update_tissue(obj, outer, fix.inner, tris)
         refresh_face(context, thickness, inverted)

@@ -21,6 +21,9 @@ class FACETISSUE_PT_tissue(SidebarPanel, bpy.types.Panel):
         layout.prop(s, "tissue_fill")
         if s.face is not None:
             layout.prop_search(s, "problem_group", s.face, "vertex_groups")
+            if s.problem_group and s.problem_group not in s.face.vertex_groups:
+                layout.label(text=f"No '{s.problem_group}' group on the face: no problem "
+                             "vertices", icon='INFO')
         missing = [name for name, obj in (("face", s.face), ("exo-surface", s.exo_surface))
                    if obj is None]
         col = layout.column()
@@ -47,7 +50,9 @@ class FACETISSUE_PT_tissue(SidebarPanel, bpy.types.Panel):
         row.prop(s, "fix_method", expand=True)
         col.operator("facetissue.fix_inverted", icon='MODIFIER').method = s.fix_method
         if s.tissue_report:
-            layout.label(text=s.tissue_report, icon='INFO')
+            col = layout.column(align=True)
+            for k, part in enumerate(s.tissue_report.replace("; ", ", ").split(", ")):
+                col.label(text=part, icon='INFO' if k == 0 else 'BLANK1')
         if s.tissue is not None:
             self.draw_scale(layout, s)
 

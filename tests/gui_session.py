@@ -164,6 +164,8 @@ def step():
         return 0.2
     if phase == "paint":
         return paint_step()
+    if phase == "tissue":
+        return tissue_step()
     return None
 
 
@@ -231,6 +233,96 @@ def paint_step():
 
         check(registration_panel.drawn["pairs"] > 0, "the landmark pairs are drawn in the viewport")
         screenshot("gui_pairs.png")
+        state["phase"], state["ticks"] = "tissue", 0
+    return 0.2
+
+
+def tissue_step():
+    """Step 4: the tissue built from the panel's settings, shown in Solid mode, one prism
+    broken by hand in Edit Mode and found again by Check Prisms."""
+    import numpy as np
+
+    win, area, region = view3d()
+    s = bpy.context.scene.facetissue
+    md = sys.modules["bl_ext.user_default.facetissue.operators.mesh_data"]
+    if state["ticks"] == 1:
+        s.landmarks.clear()
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.facetissue.build_exo_surface(fill='BIHARMONIC')
+        skin = s.ct_skin
+        sv, sf = md.mesh_vertices(skin.data).astype(np.float64), md.mesh_triangles(skin.data)
+        front = sf[(sv[sf][:, :, 1] < np.percentile(sv[:, 1], 15)).all(axis=1)]
+        used = np.unique(front)
+        remap = np.full(len(sv), -1)
+        remap[used] = np.arange(len(used))
+        face = bpy.data.objects.new("Face", md.mesh_from_arrays("Face", sv[used], remap[front]))
+        bpy.context.scene.collection.objects.link(face)
+        s.face = face
+        s.max_thickness = 0.02
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            check(bpy.ops.facetissue.build_tissue(max_thickness=s.max_thickness,
+                                                  fill=s.tissue_fill) == {'FINISHED'},
+                  "the tissue builds from the panel's settings")
+        for obj in bpy.context.view_layer.objects:
+            obj.hide_set(obj not in (s.tissue, s.exo_surface))
+        space = area.spaces[0]
+        check(space.shading.color_type == 'VERTEX', "Solid mode shows the thickness colours")
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.view3d.view_axis(type='FRONT')
+            bpy.ops.view3d.view_all()
+        return 0.5
+    if state["ticks"] in (2, 3, 4):  # scroll the sidebar down to the Tissue panel
+        sidebar = next(r for r in area.regions if r.type == 'UI')
+        x, y = sidebar.x + sidebar.width // 2, sidebar.y + sidebar.height // 2
+        win.event_simulate(type='MOUSEMOVE', value='NOTHING', x=x, y=y)
+        for _ in range(8):
+            win.event_simulate(type='WHEELDOWNMOUSE', value='PRESS', x=x, y=y)
+            win.event_simulate(type='WHEELDOWNMOUSE', value='RELEASE', x=x, y=y)
+        return 0.3
+    if state["ticks"] == 5:
+        screenshot("gui_tissue_panel.png")
+        tissue = s.tissue
+        me = tissue.data
+        n = len(me.vertices) // 2
+        inverted = np.zeros(len(me.polygons), bool)
+        me.attributes["prism_inverted"].data.foreach_get("value", inverted)
+        state["inverted"] = int(inverted.sum())
+        # The artist pushes one inner vertex far sideways in Edit Mode: its prisms invert.
+        for obj in bpy.context.view_layer.objects:
+            obj.select_set(obj == tissue)
+        bpy.context.view_layer.objects.active = tissue
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.object.mode_set(mode='EDIT')
+            bpy.ops.mesh.select_all(action='DESELECT')
+        import bmesh
+
+        bm = bmesh.from_edit_mesh(me)
+        bm.verts.ensure_lookup_table()
+        target = n + n // 2
+        bm.verts[target].co.x += 0.03
+        bmesh.update_edit_mesh(me)
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            check(bpy.ops.facetissue.check_prisms() == {'FINISHED'},
+                  "Check Prisms runs in Edit Mode")
+        check(tissue.mode == 'EDIT', "the tissue stays in Edit Mode")
+        bm = bmesh.from_edit_mesh(me)
+        bm.verts.ensure_lookup_table()
+        check(bm.verts[target].select, "the broken prism's vertices are selected")
+        return 0.5
+    if state["ticks"] == 6:
+        screenshot("gui_tissue_check.png")
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.object.mode_set(mode='OBJECT')
+        me = s.tissue.data
+        me_inv = np.zeros(len(me.polygons), bool)
+        me.attributes["prism_inverted"].data.foreach_get("value", me_inv)
+        print(f"GUI-NOTE inverted prisms {state['inverted']} after the build, "
+              f"{int(me_inv.sum())} after the hand edit")
+        check(me_inv.sum() > state["inverted"], "the hand-broken prisms are found")
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            check(bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'},
+                  "Fix Inverted (local) runs")
+        print(f"GUI-NOTE {s.tissue_report}")
         finish(1 if failures else 0)
     return 0.2
 
