@@ -182,6 +182,10 @@ def tissue_step(bpy, skin, camera):
     print(f"demo: fixed (LOCAL): {s.tissue_report}")
     bpy.ops.facetissue.check_prisms()
     print(f"demo: checked: {s.tissue_report}")
+    for ext in (".vtu", ".msh", ".inp", ".feb", ".json", ".csv"):
+        # allow_inverted: what LOCAL cannot fix (a face triangle folded over its pillars)
+        bpy.ops.facetissue.export_tissue(filepath=str(OUT / f"tissue{ext}"), allow_inverted=True)
+        print(f"demo: exported {s.export_report}")
     front = frame_camera(bpy, [s.face], (0.0, 1.0, 0.0), "Tissue front")
     hidden = [o for o in bpy.context.scene.objects if o.type == 'MESH' and o != s.face]
     for o in hidden:

@@ -2,9 +2,17 @@
 
 import bpy
 
-from . import handlers, import_ct, properties, registration_ops, skull_surface, tissue_ops
+from . import (
+    export_ops,
+    handlers,
+    import_ct,
+    properties,
+    registration_ops,
+    skull_surface,
+    tissue_ops,
+)
 
-_modules = (properties, import_ct, skull_surface, registration_ops, tissue_ops)
+_modules = (properties, import_ct, skull_surface, registration_ops, tissue_ops, export_ops)
 classes = tuple(c for m in _modules for c in m.classes)
 
 

@@ -142,6 +142,7 @@ class FaceTissueSettings(bpy.types.PropertyGroup):
                 "exo-surface; the thickness stays"),
                ('SCALE', "Scale", "Shrink all thickness by one factor (the report's way)")],
         description="How inverted prisms are fixed")
+    export_report: StringProperty(name="Last Export")
     tissue_scale_max: FloatProperty(
         name="Scale Top", default=0.02, subtype='DISTANCE', unit='LENGTH',
         description="Thickness shown in the colour map's last colour")

@@ -14,7 +14,7 @@ import os
 import sys
 
 BUNDLED = {"skimage", "scipy", "fast_simplification", "pydicom", "nrrd", "nibabel", "tifffile",
-           "PIL", "imageio", "networkx", "lazy_loader"}
+           "PIL", "imageio", "networkx", "lazy_loader", "meshio", "rich"}
 
 
 class OnlyFrom(importlib.abc.MetaPathFinder):
@@ -48,13 +48,14 @@ def main(zip_path, nrrd_path):
                                              enable_on_install=True)
     assert module in bpy.context.preferences.addons, "not enabled after install"
     import fast_simplification
+    import meshio
     import nibabel
     import nrrd
     import pydicom
     import skimage
     import tifffile
 
-    for m in (skimage, fast_simplification, pydicom, nrrd, nibabel, tifffile):
+    for m in (skimage, fast_simplification, pydicom, nrrd, nibabel, tifffile, meshio):
         assert m.__file__.startswith(blocker.root), f"{m.__name__} came from {m.__file__}"
         print(f"bundled: {m.__name__} {getattr(m, '__version__', '')} from the extension")
     assert bpy.ops.facetissue.import_ct(filepath=nrrd_path, target_faces=3000) == {'FINISHED'}
@@ -62,6 +63,18 @@ def main(zip_path, nrrd_path):
     assert s.ct_bone is not None and len(s.ct_bone.data.polygons) > 1000
     assert s.ct_skin is not None and len(s.ct_skin.data.polygons) > 1000
     print("import:", s.ct_report)
+    # Step 4 and 5 on the bundled wheels too: the skin's front as the face, the bone's
+    # exo-surface as the wall, a VTU written by the bundled meshio.
+    assert bpy.ops.facetissue.height_map(resolution_theta=128, resolution_height=128) \
+        == {'FINISHED'}
+    assert bpy.ops.facetissue.build_exo_surface(fill='BADNESS') == {'FINISHED'}
+    s.face = s.ct_skin
+    assert bpy.ops.facetissue.build_tissue(max_thickness=0.03) == {'FINISHED'}
+    out = os.path.join(os.environ["HOME"], "tissue.vtu")
+    assert bpy.ops.facetissue.export_tissue(filepath=out, allow_inverted=True) == {'FINISHED'}
+    assert os.path.getsize(out) > 1000
+    print("tissue:", s.tissue_report)
+    print("export:", s.export_report)
     bpy.ops.preferences.addon_disable(module=module)
     assert module not in bpy.context.preferences.addons
     assert not hasattr(bpy.types.Scene, "facetissue"), "scene settings left after disable"

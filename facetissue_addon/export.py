@@ -1,0 +1,366 @@
+"""The tissue leaves Blender: FEM meshes of wedges and the mass-spring model.
+
+Nodes ``0..N-1`` are the skin (the face's vertices), ``N..2N-1`` the bone (the
+inner points), as on the tissue mesh. Each prism is one wedge whose first
+triangle is the inner one, wound like the face triangle, so its right-hand
+normal points toward the second (the skin): the order of Gmsh's prism, Abaqus
+C3D6 and FEBio's penta6. VTK's own wedge has that normal pointing away from the
+second triangle; meshio, which writes VTU, Gmsh and Abaqus, swaps the order for
+VTK by itself. FEBio's XML is written with the standard library.
+
+The mass-spring model follows Lee, Terzopoulos and Waters (1995): point masses
+on three layers (epidermis at the skin, fascia part way down each pillar, bone
+at the inner point, fixed), joined by springs within the epidermis and the
+fascia and across the dermal-fatty layer (skin to fascia) and the muscle layer
+(fascia to bone), straight down each pillar and across each prism's sides. SI
+units throughout.
+"""
+
+import json
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FaceTissueError
+
+FORMATS = {
+    ".vtu": "VTK XML unstructured grid (ParaView)",
+    ".msh": "Gmsh 4.1, 6-node prisms",
+    ".inp": "Abaqus input, C3D6 elements, skin and bone node sets",
+    ".feb": "FEBio 4.0 model, penta6, neo-Hookean, bone fixed",
+    ".json": "mass-spring model (Lee, Terzopoulos and Waters 1995)",
+    ".csv": "per-vertex thickness and reason",
+}
+SKIN, BONE, FASCIA = 0, 1, 2  # the ``layer`` point data; the JSON names them
+
+# FEBio's soft tissue: neo-Hookean with E = 15 kPa (facial soft tissue, as in Chabanas,
+# Luboz and Payan 2003), v = 0.45 (nearly incompressible without locking linear
+# wedges), 1050 kg/m^3.
+FEBIO_E = 15e3
+FEBIO_V = 0.45
+DENSITY = 1050.0
+
+
+@dataclass
+class MassSpringParameters:
+    """Defaults after the 1995 paper's scheme: a stiff epidermis, a soft dermal-fatty
+    layer, a firmer muscle layer, the fascia between. Each spring's stiffness is its
+    layer's constant over its rest length (k = c / L, so a layer's springs act like one
+    material whatever the mesh size)."""
+
+    fascia_fraction: float = 0.5  # fascia at this fraction of each pillar from the skin
+    density: float = DENSITY  # kg/m^3
+    constants: dict = field(default_factory=lambda: {  # c in N: k = c / L
+        "epidermis": 2.0, "dermal-fatty": 0.1, "fascia": 1.0, "muscle": 0.4})
+    damping_ratio: float = 0.05  # of critical damping, for a median spring and node
+    safety: float = 0.5  # the time step as a fraction of the explicit stability limit
+
+
+@dataclass
+class TissueModel:
+    outer: np.ndarray  # (N, 3) skin points, metres
+    inner: np.ndarray  # (N, 3) bone points
+    triangles: np.ndarray  # (F, 3) face triangles, outward
+    reason: np.ndarray | None = None  # (N,) ft_reason when known
+
+    @property
+    def n(self) -> int:
+        return len(self.outer)
+
+    @property
+    def thickness(self) -> np.ndarray:
+        return np.linalg.norm(self.outer - self.inner, axis=1)
+
+    @property
+    def points(self) -> np.ndarray:
+        return np.concatenate([self.outer, self.inner])
+
+    @property
+    def wedges(self) -> np.ndarray:
+        """(F, 6): inner triangle first (its normal toward the skin), then the skin's."""
+        t = np.asarray(self.triangles, np.int64)
+        return np.concatenate([t + self.n, t], axis=1)
+
+    @property
+    def layer(self) -> np.ndarray:
+        return np.repeat(np.array([SKIN, BONE], np.int32), self.n)
+
+
+def wedge_volumes(points: np.ndarray, wedges: np.ndarray) -> np.ndarray:
+    """Signed volume of each wedge in the VTK/Gmsh/Abaqus/FEBio order (positive when the
+    first triangle's right-hand normal points toward the second), from its five faces."""
+    p = points[wedges]
+    faces = [(0, 2, 1), (3, 4, 5), (0, 1, 4), (0, 4, 3), (1, 2, 5), (1, 5, 4), (2, 0, 3),
+             (2, 3, 5)]
+    volume = np.zeros(len(wedges))
+    for a, b, c in faces:
+        volume += np.einsum("ij,ij->i", p[:, a], np.cross(p[:, b], p[:, c]))
+    return volume / 6.0
+
+
+def check_exportable(model: TissueModel, inverted: np.ndarray, allow_inverted: bool) -> None:
+    count = int(np.count_nonzero(inverted))
+    if count and not allow_inverted:
+        raise FaceTissueError(
+            f"{count} inverted prisms: a solver rejects them. Check Prisms selects them; fix "
+            "them (Fix Inverted Prisms, or by hand), or export with allow_inverted")
+    if len(model.triangles) == 0:
+        raise FaceTissueError("the tissue has no prisms to export")
+
+
+# -- writing safely ---------------------------------------------------------------------------
+
+def atomic_write(path: str, write) -> None:
+    """``write(temporary_path)`` then rename over ``path``: no partial file is ever left."""
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(folder):
+        raise FaceTissueError(f"cannot write {path}: the folder {folder} does not exist")
+    ext = os.path.splitext(path)[1]
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".facetissue-", suffix=ext, dir=folder)
+    except OSError as e:
+        raise FaceTissueError(f"cannot write {path}: {e.strerror or e}") from e
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; an export is not
+        os.replace(tmp, path)
+    except OSError as e:
+        raise FaceTissueError(f"cannot write {path}: {e.strerror or e}") from e
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def export(path: str, model: TissueModel, params: MassSpringParameters | None = None) -> str:
+    """Write ``model`` in the format its extension names; returns a one-line summary."""
+    ext = os.path.splitext(path)[1].lower()
+    writers = {".vtu": _write_meshio, ".msh": _write_meshio, ".inp": _write_meshio,
+               ".feb": _write_febio, ".json": _write_mass_spring, ".csv": _write_csv}
+    if ext not in writers:
+        raise FaceTissueError(f"unknown extension {ext or '(none)'!r} for {path}: use one of "
+                              + ", ".join(FORMATS))
+    summary = {}
+
+    def write(tmp):
+        summary["text"] = writers[ext](tmp, model, ext, params or MassSpringParameters())
+
+    atomic_write(path, write)
+    return f"{os.path.basename(path)}: {summary['text']}"
+
+
+# -- FEM --------------------------------------------------------------------------------------
+
+def _write_meshio(path: str, model: TissueModel, ext: str, _params) -> str:
+    import meshio
+
+    n = model.n
+    point_data = {"thickness": np.tile(model.thickness, 2), "layer": model.layer}
+    mesh = meshio.Mesh(model.points, [("wedge", model.wedges)], point_data=point_data)
+    if ext == ".vtu":
+        meshio.write(path, mesh, file_format="vtu")
+    elif ext == ".msh":
+        mesh.cell_data = {"gmsh:physical": [np.ones(len(model.triangles), np.int32)],
+                          "gmsh:geometrical": [np.ones(len(model.triangles), np.int32)]}
+        mesh.point_data = {}
+        meshio.write(path, mesh, file_format="gmsh", binary=False)
+    else:
+        mesh.point_data = {}
+        mesh.point_sets = {"SKIN": np.arange(n), "BONE": np.arange(n, 2 * n)}
+        meshio.write(path, mesh, file_format="abaqus")
+    return f"{2 * n:,} nodes, {len(model.triangles):,} wedges"
+
+
+def _write_febio(path: str, model: TissueModel, _ext, _params) -> str:
+    n = model.n
+    root = ET.Element("febio_spec", version="4.0")
+    ET.SubElement(root, "Module", type="solid")
+    control = ET.SubElement(root, "Control")
+    for tag, text in (("analysis", "STATIC"), ("time_steps", "10"), ("step_size", "0.1"),
+                      ("plot_level", "PLOT_MAJOR_ITRS")):
+        ET.SubElement(control, tag).text = text
+    stepper = ET.SubElement(control, "time_stepper", type="default")
+    ET.SubElement(stepper, "max_retries").text = "5"
+    ET.SubElement(stepper, "opt_iter").text = "10"
+    solver = ET.SubElement(control, "solver", type="solid")
+    ET.SubElement(solver, "max_refs").text = "15"
+    qn = ET.SubElement(solver, "qn_method", type="BFGS")
+    ET.SubElement(qn, "max_ups").text = "10"
+    material = ET.SubElement(ET.SubElement(root, "Material"), "material", id="1",
+                             name="SoftTissue", type="neo-Hookean")
+    ET.SubElement(material, "density").text = f"{DENSITY:g}"
+    ET.SubElement(material, "E").text = f"{FEBIO_E:g}"
+    ET.SubElement(material, "v").text = f"{FEBIO_V:g}"
+    mesh = ET.SubElement(root, "Mesh")
+    nodes = ET.SubElement(mesh, "Nodes", name="Tissue")
+    for i, p in enumerate(model.points, start=1):
+        ET.SubElement(nodes, "node", id=str(i)).text = f"{p[0]:.9g},{p[1]:.9g},{p[2]:.9g}"
+    elements = ET.SubElement(mesh, "Elements", type="penta6", name="Tissue")
+    for k, w in enumerate(model.wedges + 1, start=1):
+        ET.SubElement(elements, "elem", id=str(k)).text = ",".join(map(str, w))
+    for name, first in (("Skin", 1), ("Bone", n + 1)):
+        ET.SubElement(mesh, "NodeSet", name=name).text = ",".join(
+            map(str, range(first, first + n)))
+    ET.SubElement(ET.SubElement(root, "MeshDomains"), "SolidDomain", name="Tissue",
+                  mat="SoftTissue")
+    bc = ET.SubElement(ET.SubElement(root, "Boundary"), "bc", name="FixedBone",
+                       node_set="Bone", type="zero displacement")
+    for dof in ("x_dof", "y_dof", "z_dof"):
+        ET.SubElement(bc, dof).text = "1"
+    # The step: the tissue settling under gravity on its fixed bone, in 10 steps.
+    loads = ET.SubElement(root, "Loads")
+    gravity = ET.SubElement(loads, "body_load", type="const")
+    for axis, value in (("x", "0"), ("y", "0"), ("z", "-9.81")):
+        ET.SubElement(gravity, axis).text = value
+    plot = ET.SubElement(ET.SubElement(root, "Output"), "plotfile", type="febio")
+    for var in ("displacement", "stress"):
+        ET.SubElement(plot, "var", type=var)
+    ET.indent(root)
+    ET.ElementTree(root).write(path, encoding="ISO-8859-1", xml_declaration=True)
+    return f"{2 * n:,} nodes, {len(model.triangles):,} penta6, bone fixed"
+
+
+# -- mass-spring ------------------------------------------------------------------------------
+
+@dataclass
+class MassSpring:
+    positions: np.ndarray  # (M, 3)
+    masses: np.ndarray  # (M,)
+    layers: np.ndarray  # (M,) SKIN, FASCIA, BONE
+    fixed: np.ndarray  # (M,) bool
+    springs: np.ndarray  # (S, 2)
+    rest_length: np.ndarray  # (S,)
+    stiffness: np.ndarray  # (S,)
+    kinds: list[str]  # (S,)
+    time_step: float
+    damping: float
+
+
+def _edges(triangles: np.ndarray, n: int) -> np.ndarray:
+    t = np.asarray(triangles, np.int64)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    key = np.unique(np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1]))
+    return np.stack([key // n, key % n], axis=1)
+
+
+def mass_spring(model: TissueModel, params: MassSpringParameters) -> MassSpring:
+    n = model.n
+    f = params.fascia_fraction
+    if not 0.0 < f < 1.0:
+        raise FaceTissueError(f"the fascia fraction must be between 0 and 1, not {f}")
+    fascia = model.outer - f * (model.outer - model.inner)
+    positions = np.concatenate([model.outer, fascia, model.inner])
+    skin, mid, bone = np.arange(n), np.arange(n, 2 * n), np.arange(2 * n, 3 * n)
+    layers = np.concatenate([np.full(n, SKIN), np.full(n, FASCIA), np.full(n, BONE)])
+    # Masses: each layer's half-prism (a wedge) gives a sixth of its mass to each corner.
+    masses = np.zeros(3 * n)
+    t = np.asarray(model.triangles, np.int64)
+    for top, bottom in ((skin, mid), (mid, bone)):
+        wedges = np.concatenate([bottom[t], top[t]], axis=1)
+        volume = np.abs(wedge_volumes(positions, wedges))
+        for k in range(6):
+            masses += np.bincount(wedges[:, k], params.density * volume / 6.0, 3 * n)
+    edges = _edges(t, n)
+    i, j = edges[:, 0], edges[:, 1]
+    groups = [
+        ("epidermis", np.stack([skin[i], skin[j]], 1)),
+        ("fascia", np.stack([mid[i], mid[j]], 1)),
+        ("dermal-fatty", np.concatenate([np.stack([skin, mid], 1),
+                                         np.stack([skin[i], mid[j]], 1),
+                                         np.stack([skin[j], mid[i]], 1)])),
+        ("muscle", np.concatenate([np.stack([mid, bone], 1),
+                                   np.stack([mid[i], bone[j]], 1),
+                                   np.stack([mid[j], bone[i]], 1)])),
+    ]
+    springs = np.concatenate([g for _k, g in groups])
+    kinds = [k for k, g in groups for _ in range(len(g))]
+    constant = np.concatenate([np.full(len(g), params.constants[k]) for k, g in groups])
+    rest = np.linalg.norm(positions[springs[:, 0]] - positions[springs[:, 1]], axis=1)
+    used = np.zeros(3 * n, bool)
+    used[t.ravel()] = used[t.ravel() + n] = used[t.ravel() + 2 * n] = True
+    keep = (rest > 1e-9) & used[springs[:, 0]] & used[springs[:, 1]]
+    springs, rest, constant = springs[keep], rest[keep], constant[keep]
+    kinds = [k for k, ok in zip(kinds, keep) if ok]
+    # Near-zero pillars (a prism shortened to almost nothing by a fix) would make a
+    # spring stiffer and a node lighter without bound, and the stable time step with
+    # them: stiffness uses at least a quarter of the typical length of its kind, and a
+    # node weighs at least a tenth of the typical node of its layer.
+    kind_index = np.array(kinds)
+    floor = np.zeros(len(rest))
+    for kind in set(kinds):
+        sel = kind_index == kind
+        floor[sel] = 0.25 * np.median(rest[sel])
+    stiffness = constant / np.maximum(rest, floor)
+    fixed = (layers == BONE) | ~used
+    for layer in (SKIN, FASCIA, BONE):
+        sel = (layers == layer) & used
+        if sel.any():
+            masses[sel] = np.maximum(masses[sel], 0.1 * np.median(masses[sel]))
+    masses[~used] = 1.0  # loose vertices: fixed, their mass never matters
+    # Explicit stability: omega_max^2 <= max over nodes of 2 * sum(k) / m (Gershgorin).
+    k_sum = np.zeros(3 * n)
+    for end in (0, 1):
+        k_sum += np.bincount(springs[:, end], stiffness, 3 * n)
+    free = ~fixed
+    omega_max = np.sqrt(np.max(2.0 * k_sum[free] / masses[free]))
+    dt = params.safety * 2.0 / omega_max
+    m_med, k_med = float(np.median(masses[free])), float(np.median(stiffness))
+    damping = params.damping_ratio * 2.0 * np.sqrt(k_med * m_med)
+    damping = min(damping, 0.5 * float(masses[free].min()) / dt)  # stays stable explicitly
+    return MassSpring(positions, masses, layers, fixed, springs, rest, stiffness, kinds,
+                      float(dt), float(damping))
+
+
+LAYER_NAMES = {SKIN: "skin", FASCIA: "fascia", BONE: "bone"}
+
+
+def mass_spring_document(ms: MassSpring, params: MassSpringParameters) -> dict:
+    return {
+        "format": "facetissue-mass-spring",
+        "version": 1,
+        "units": {"length": "m", "mass": "kg", "time": "s", "stiffness": "N/m",
+                  "damping": "N*s/m"},
+        "model": "Lee, Terzopoulos and Waters 1995: epidermis, fascia and bone layers",
+        "parameters": {
+            "fascia_fraction": params.fascia_fraction,
+            "density": params.density,
+            "layer_constants": params.constants,
+            "stiffness_rule": "k = layer_constant / rest_length",
+            "damping_ratio": params.damping_ratio,
+            "time_step_rule": "safety * 2 / omega_max, omega_max^2 <= max_i 2 sum_j k_ij / m_i",
+            "integrator": "semi-implicit Euler: v += dt * (F_springs - damping * v) / m; "
+                          "x += dt * v; fixed nodes do not move",
+        },
+        "time_step": ms.time_step,
+        "damping": ms.damping,
+        "nodes": [{"position": [float(x) for x in p], "mass": float(m),
+                   "layer": LAYER_NAMES[int(layer)], "fixed": bool(fx)}
+                  for p, m, layer, fx in zip(ms.positions, ms.masses, ms.layers, ms.fixed)],
+        "springs": [{"nodes": [int(a), int(b)], "rest_length": float(r), "stiffness": float(k),
+                     "kind": kind}
+                    for (a, b), r, k, kind in zip(ms.springs, ms.rest_length, ms.stiffness,
+                                                  ms.kinds)],
+    }
+
+
+def _write_mass_spring(path: str, model: TissueModel, _ext, params) -> str:
+    ms = mass_spring(model, params)
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(mass_spring_document(ms, params), fh)
+    return (f"{len(ms.masses):,} masses, {len(ms.springs):,} springs, time step "
+            f"{ms.time_step:.2e} s")
+
+
+def _write_csv(path: str, model: TissueModel, _ext, _params) -> str:
+    reason = model.reason if model.reason is not None else np.full(model.n, -1)
+    th = model.thickness
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        fh.write("vertex,x,y,z,thickness_mm,reason\n")
+        for i, (p, t, r) in enumerate(zip(model.outer.tolist(), th.tolist(), reason.tolist())):
+            fh.write(f"{i},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{t * 1000:.4f},{r}\n")
+    return f"{model.n:,} vertices"
