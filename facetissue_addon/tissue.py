@@ -442,17 +442,24 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         region = grown
         moving = region & (degree > 0)
         attached = moving if on_wall is None else moving & on_wall
+        # Only the region's edges take part: the rest of the face stays where it is.
+        edge = moving[rows]
+        r_rows, r_cols = rows[edge], cols[edge]
+        stale = 0
         for it in range(iterations):
-            total = np.stack([np.bincount(rows, inner[cols, k], n) for k in range(3)], axis=1)
+            total = np.stack([np.bincount(r_rows, inner[r_cols, k], n) for k in range(3)],
+                             axis=1)
             mean_nb = total / np.maximum(degree, 1)[:, None]
             inner[moving] = 0.5 * inner[moving] + 0.5 * mean_nb[moving]
-            if it % 10 == 9:
+            if it % 25 == 24:
                 if project is not None and attached.any():
                     inner[attached] = project(inner[attached])
                 count = int(remaining().sum())
                 if count < best_count:
-                    best, best_count = inner.copy(), count
-                if not count:
+                    best, best_count, stale = inner.copy(), count, 0
+                else:
+                    stale += 1
+                if not count or stale >= 2:  # no better for 50 steps: grow instead
                     break
         # Smoothing can make a strongly curved region worse; never keep that.
         inner = best.copy()

@@ -6,6 +6,7 @@ from . import (
     export_ops,
     handlers,
     import_ct,
+    pipeline,
     properties,
     registration_ops,
     skull_surface,
@@ -16,14 +17,20 @@ _modules = (properties, import_ct, skull_surface, registration_ops, tissue_ops, 
 classes = tuple(c for m in _modules for c in m.classes)
 
 
+_cli = []
+
+
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     properties.register()
     handlers.register()
+    _cli.append(bpy.utils.register_cli_command("facetissue", pipeline.cli))
 
 
 def unregister():
+    while _cli:
+        bpy.utils.unregister_cli_command(_cli.pop())
     tissue_ops.cache.clear()
     handlers.unregister()
     properties.unregister()

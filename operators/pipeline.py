@@ -1,0 +1,283 @@
+"""The whole pipeline headless: ``blender -b --command facetissue run ...``.
+
+    blender -b --command facetissue run --ct SCAN --face FACE.obj --out OUT.blend
+        [--export tissue.vtu] [--landmarks pairs.csv] [--max-thickness 0.03]
+
+``--ct`` may be a folder of scans (each subfolder, or each .nrrd/.nii/.tif file, is one
+scan): then ``--out`` is a folder and every scan gets ``OUT/<scan>.blend`` (and
+``OUT/<scan><ext>`` for ``--export .vtu`` or a file name whose extension is used), a
+failure in one never stops the rest, and a table sums them up. The same runs from
+Python with ``run_pipeline(...)`` / ``run_scans(...)``, through the operators, so a
+script, the command and the panels do exactly the same.
+
+The landmark file is CSV with the header ``face_x,face_y,face_z,ct_x,ct_y,ct_z``: a
+point on the face in the OBJ's own coordinates and units, and the matching CT point
+in patient (DICOM LPS) millimetres; each is snapped to the nearest vertex. Without
+it, the face starts centred on the front of the CT skin and ICP registers it.
+"""
+
+import argparse
+import csv
+import os
+import time
+import traceback
+
+import bpy
+import numpy as np
+
+from ..facetissue_addon import obj as objio
+from ..facetissue_addon.errors import FaceTissueError
+from ..facetissue_addon.export import FORMATS
+from .mesh_data import mesh_from_arrays, mesh_vertices
+
+SCAN_FILES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".tif", ".tiff")
+
+
+def _log(message: str) -> None:
+    print(f"facetissue: {message}", flush=True)
+
+
+def _call(op, what: str, **kwargs) -> None:
+    """An operator that must finish: its error becomes ours, with the step named."""
+    try:
+        result = op(**kwargs)
+    except RuntimeError as e:
+        raise FaceTissueError(f"{what}: {str(e).strip().splitlines()[-1]}") from e
+    if result != {'FINISHED'}:
+        raise FaceTissueError(f"{what} did not finish ({', '.join(result)})")
+
+
+def face_scale(verts: np.ndarray) -> float:
+    """Metres per OBJ unit, guessed from the size of a face (about 0.2 m across)."""
+    size = float(np.linalg.norm(verts.max(axis=0) - verts.min(axis=0)))
+    if size < 2.0:
+        return 1.0
+    return 0.01 if size < 80.0 else 0.001
+
+
+def load_face(path: str, scale: float | None = None, y_up: bool = True):
+    """The face OBJ as an object in world space (metres, LPS) and its raw vertices."""
+    raw, tris = objio.read_obj(path)
+    if scale is None:
+        scale = face_scale(raw)
+    verts = objio.y_up_to_lps(raw, scale) if y_up else raw * scale
+    name = os.path.splitext(os.path.basename(path))[0] or "Face"
+    obj = bpy.data.objects.new(name, mesh_from_arrays(name, verts, tris))
+    bpy.context.scene.collection.objects.link(obj)
+    return obj, raw
+
+
+def read_landmarks(path: str) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+        face = np.array([[float(r[f"face_{a}"]) for a in "xyz"] for r in rows])
+        ct = np.array([[float(r[f"ct_{a}"]) for a in "xyz"] for r in rows])
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise FaceTissueError(f"{path}: not a landmark file with columns face_x, face_y, "
+                              f"face_z, ct_x, ct_y, ct_z ({e})") from e
+    if len(rows) < 3:
+        raise FaceTissueError(f"{path}: {len(rows)} landmark pairs, at least 3 are needed")
+    return face, ct
+
+
+def _nearest(points: np.ndarray, to: np.ndarray) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points).query(to)[1]
+
+
+def centre_on_skin(face, skin) -> None:
+    """A start for ICP: the face's middle on the front of the skin, tips level."""
+    fv = mesh_vertices(face.data).astype(np.float64)
+    m = np.array(skin.matrix_world)
+    sv = mesh_vertices(skin.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    front = sv[sv[:, 1] < np.percentile(sv[:, 1], 10)]  # the face looks along -Y
+    offset = np.array([front[:, 0].mean() - fv[:, 0].mean(), sv[:, 1].min() - fv[:, 1].min(),
+                       front[:, 2].mean() - fv[:, 2].mean()])
+    face.location = offset.tolist()
+    bpy.context.view_layer.update()
+
+
+def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
+                 landmarks: str | None = None, max_thickness: float = 0.0,
+                 face_units: float | None = None, fill: str = 'BIHARMONIC',
+                 target_faces: int = 50000) -> dict:
+    """CT and face in, a .blend (and an export) out; returns the numbers of each step.
+
+    Raises FaceTissueError with the step that failed.
+    """
+    started = time.perf_counter()
+    steps = 8
+    summary = {"scan": ct}
+
+    def step(k, text):
+        _log(f"[{k}/{steps}] {text} ({time.perf_counter() - started:.1f} s)")
+
+    if not os.path.exists(face):
+        raise FaceTissueError(f"face: {face} does not exist")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    s = bpy.context.scene.facetissue
+    step(1, f"importing {ct}")
+    _call(bpy.ops.facetissue.import_ct, "CT import", filepath=os.path.abspath(ct),
+          target_faces=target_faces)
+    summary["ct"] = s.ct_report
+    step(2, "skull height map and suggested bad mask")
+    _call(bpy.ops.facetissue.height_map, "height map")
+    _call(bpy.ops.facetissue.suggest_bad_mask, "bad mask")
+    step(3, "exo-surface")
+    _call(bpy.ops.facetissue.build_exo_surface, "exo-surface", fill=fill)
+    summary["exo_surface"] = f"{len(s.exo_surface.data.polygons):,} triangles"
+    step(4, f"face {face}")
+    face_obj, raw = load_face(face, face_units)
+    s.face = face_obj
+    s.register_mode = 'SIMILARITY'
+    step(5, "registration " + (f"from {landmarks}" if landmarks else "by ICP from a centred start"))
+    if landmarks:
+        face_pts, ct_mm = read_landmarks(landmarks)
+        skin = s.ct_skin
+        m = np.array(skin.matrix_world)
+        sv = mesh_vertices(skin.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        for i, j in zip(_nearest(raw, face_pts), _nearest(sv, ct_mm / 1000.0)):
+            _call(bpy.ops.facetissue.landmark_add, "landmark pair", source_index=int(i),
+                  target_index=int(j))
+        _call(bpy.ops.facetissue.align_landmarks, "registration", mode='SIMILARITY')
+    else:
+        centre_on_skin(face_obj, s.ct_skin)
+    _call(bpy.ops.facetissue.refine_icp, "registration refinement", iterations=50)
+    summary["registration"] = s.registration_report
+    step(6, "tissue")
+    _call(bpy.ops.facetissue.build_tissue, "tissue", max_thickness=max_thickness)
+    summary["tissue"] = s.tissue_report
+    _call(bpy.ops.facetissue.fix_inverted, "fixing inverted prisms", method='LOCAL')
+    summary["fix"] = s.tissue_report
+    step(7, f"saving {out}")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise FaceTissueError(f"cannot save {out}: the folder {folder} does not exist")
+    _call(bpy.ops.wm.save_as_mainfile, "saving", filepath=os.path.abspath(out))
+    if export:
+        step(8, f"exporting {export}")
+        _call(bpy.ops.facetissue.export_tissue, "export", filepath=os.path.abspath(export),
+              allow_inverted=True)
+        summary["export"] = s.export_report
+    summary["seconds"] = round(time.perf_counter() - started, 1)
+    _log(f"done in {summary['seconds']} s: {summary['tissue']}; {summary['fix']}")
+    return summary
+
+
+def find_scans(folder: str) -> list[str]:
+    """One scan per subfolder or scan file; a folder of DICOM slices is one scan."""
+    entries = sorted(os.listdir(folder))
+    scans = [os.path.join(folder, e) for e in entries
+             if os.path.isdir(os.path.join(folder, e))
+             or e.lower().endswith(SCAN_FILES)]
+    return scans
+
+
+def _export_path(export: str | None, out_dir: str, name: str) -> str | None:
+    if not export:
+        return None
+    ext = export if export.startswith(".") else os.path.splitext(export)[1]
+    return os.path.join(out_dir, name + ext)
+
+
+def run_scans(ct_folder: str, face: str, out_dir: str, export: str | None = None,
+              **options) -> list[dict]:
+    """Every scan of a folder, each to its own .blend; failures are recorded, not raised."""
+    scans = find_scans(ct_folder)
+    if not scans:
+        raise FaceTissueError(f"{ct_folder}: no scans (subfolders or .nrrd/.nii/.tif files)")
+    os.makedirs(out_dir, exist_ok=True)
+    results = []
+    for k, scan in enumerate(scans, start=1):
+        name = os.path.basename(scan.rstrip(os.sep))
+        for ext in sorted(SCAN_FILES, key=len, reverse=True):
+            if name.lower().endswith(ext):
+                name = name[:-len(ext)]
+                break
+        _log(f"scan {k} of {len(scans)}: {scan}")
+        try:
+            r = run_pipeline(scan, face, os.path.join(out_dir, name + ".blend"),
+                             _export_path(export, out_dir, name), **options)
+            r["ok"] = True
+        except FaceTissueError as e:
+            _log(f"scan {scan} failed: {e}")
+            r = {"scan": scan, "ok": False, "error": str(e)}
+        results.append(r)
+    return results
+
+
+def summary_table(results: list[dict]) -> str:
+    lines = [f"{'scan':40s} {'result':8s} details"]
+    for r in results:
+        name = os.path.basename(r["scan"].rstrip(os.sep))[:40]
+        if r["ok"]:
+            lines.append(f"{name:40s} {'ok':8s} {r['seconds']} s; {r['fix']}")
+        else:
+            lines.append(f"{name:40s} {'FAILED':8s} {r['error']}")
+    return "\n".join(lines)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="blender -b --command facetissue",
+        description="Face Tissue, headless: CT scan and face mesh to a tissue model.")
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="the whole pipeline for one scan or a folder of scans")
+    run.add_argument("--ct", required=True,
+                     help="CT scan (DICOM folder or file, .nrrd, .nii(.gz), .tif) or a folder "
+                          "of scans")
+    run.add_argument("--face", required=True, help="face mesh (.obj)")
+    run.add_argument("--out", required=True,
+                     help="output .blend (a folder when --ct is a folder of scans)")
+    run.add_argument("--export", help="also export the tissue: " + ", ".join(FORMATS)
+                     + " (with a folder of scans: the extension, e.g. .vtu)")
+    run.add_argument("--landmarks", help="landmark pairs CSV (face_x..z in the OBJ's units, "
+                                         "ct_x..z in patient mm); ICP from a centred start "
+                                         "without")
+    run.add_argument("--max-thickness", type=float, default=0.0,
+                     help="metres; thicker hits are filled from the neighbours (0: no limit)")
+    run.add_argument("--face-units", type=float, default=None,
+                     help="metres per OBJ unit (guessed from the face's size when not given)")
+    run.add_argument("--target-faces", type=int, default=50000,
+                     help="triangles per CT surface after decimation")
+    return p
+
+
+def is_scan_folder(path: str) -> bool:
+    """A folder of scans, not a DICOM series: it has subfolders or scan files."""
+    if not os.path.isdir(path):
+        return False
+    return any(os.path.isdir(os.path.join(path, e)) or e.lower().endswith(SCAN_FILES)
+               for e in os.listdir(path))
+
+
+def main(argv: list[str]) -> int:
+    try:
+        args = parser().parse_args(argv)
+    except SystemExit as e:  # argparse's own message is printed already
+        return int(e.code or 0) if isinstance(e.code, int) else 2
+    options = {"max_thickness": args.max_thickness, "face_units": args.face_units,
+               "target_faces": args.target_faces, "landmarks": args.landmarks}
+    try:
+        if is_scan_folder(args.ct):
+            results = run_scans(args.ct, args.face, args.out, args.export, **options)
+            print(summary_table(results), flush=True)
+            failed = [r for r in results if not r["ok"]]
+            _log(f"{len(results) - len(failed)} of {len(results)} scans done")
+            return 1 if failed else 0
+        run_pipeline(args.ct, args.face, args.out, args.export, **options)
+        return 0
+    except FaceTissueError as e:
+        _log(f"failed: {e}")
+        return 1
+    except Exception:  # noqa: BLE001 - a command line must say why and exit non-zero
+        traceback.print_exc()
+        _log("failed: an unexpected error (above)")
+        return 2
+
+
+def cli(argv: list[str]) -> int:
+    """The ``facetissue`` command of ``blender --command``."""
+    return main(list(argv))

@@ -1,0 +1,109 @@
+"""The headless pipeline: one scan, a folder of scans, landmarks, exit codes."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import IN_REAL_BLENDER, ROOT, ft
+
+pytestmark = pytest.mark.bpy
+
+
+def pipeline():
+    return __import__(f"{ft.__name__}.operators.pipeline", fromlist=["x"])
+
+
+@pytest.fixture(scope="module")
+def face_obj(phantom_import, tmp_path_factory):
+    """The phantom skin's front as an optical scan would give it: an OBJ in centimetres,
+    Y up, looking along +Z, moved off the CT's frame."""
+    sv, sf = phantom_import.skin.vertices.astype(np.float64), phantom_import.skin.faces
+    front = sf[(sv[sf][:, :, 1] < -0.06).all(axis=1)]
+    used = np.unique(front)
+    remap = np.full(len(sv), -1)
+    remap[used] = np.arange(len(used))
+    lps = sv[used]
+    # LPS (x, y, z) -> OBJ (x, z, -y), centimetres, shifted 3 cm
+    obj = np.stack([lps[:, 0], lps[:, 2], -lps[:, 1]], axis=1) * 100 + [3.0, -2.0, 1.0]
+    path = tmp_path_factory.mktemp("face") / "face.obj"
+    with open(path, "w") as fh:
+        fh.writelines(f"v {x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in obj)
+        fh.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in remap[front])
+    return path, obj, lps
+
+
+def test_one_scan_by_icp_from_a_centred_start(bpy_scene, phantom_dicom, face_obj, tmp_path):
+    bpy = bpy_scene
+    path, _obj, lps = face_obj
+    out, vtu = tmp_path / "head.blend", tmp_path / "head.vtu"
+    r = pipeline().run_pipeline(str(phantom_dicom), str(path), str(out), str(vtu),
+                                target_faces=20000)
+    assert out.exists() and vtu.exists() and r["seconds"] > 0
+    assert "prisms" in r["tissue"] and "inverted" in r["fix"]
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    s = bpy.context.scene.facetissue
+    for name in ("ct_bone", "ct_skin", "exo_surface", "face", "tissue", "height_map",
+                 "bad_mask", "use_mask"):
+        assert getattr(s, name) is not None, name
+    # ICP found the face's pose: its vertices lie on the CT skin again.
+    m = np.array(s.face.matrix_world)
+    md = __import__(f"{ft.__name__}.operators.mesh_data", fromlist=["x"])
+    world = md.mesh_vertices(s.face.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    err = np.linalg.norm(world - lps, axis=1)
+    print(f"pipeline ICP from a centred start: {np.median(err) * 1000:.2f} mm median error")
+    assert np.median(err) < 0.002
+
+
+def test_landmarks_and_a_folder_of_scans(bpy_scene, phantom_dicom, face_obj, tmp_path):
+    path, obj, lps = face_obj
+    pairs = tmp_path / "pairs.csv"
+    picks = np.linspace(0, len(obj) - 1, 6).astype(int)
+    with open(pairs, "w") as fh:
+        fh.write("face_x,face_y,face_z,ct_x,ct_y,ct_z\n")
+        for i in picks:
+            fh.write(",".join(f"{v:.5f}" for v in (*obj[i], *(lps[i] * 1000))) + "\n")
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    os.symlink(phantom_dicom, scans / "phantom")
+    (scans / "broken").mkdir()  # an empty folder: that scan fails, the others go on
+    (scans / "broken" / "notes.txt").write_text("no CT here")
+    out = tmp_path / "out"
+    code = pipeline().main(["run", "--ct", str(scans), "--face", str(path), "--out", str(out),
+                            "--export", ".csv", "--landmarks", str(pairs),
+                            "--target-faces", "20000"])
+    assert code == 1  # one of the two failed
+    assert (out / "phantom.blend").exists() and (out / "phantom.csv").exists()
+    assert not (out / "broken.blend").exists()
+    assert pipeline().main(["run", "--ct", str(tmp_path / "nothing"), "--face", str(path),
+                            "--out", str(tmp_path / "x.blend")]) == 1
+    assert pipeline().main(["run", "--face", str(path)]) == 2  # argparse: missing --ct
+
+
+def test_bad_landmark_file(tmp_path):
+    bad = tmp_path / "pairs.csv"
+    bad.write_text("a,b\n1,2\n")
+    err = __import__(f"{ft.__name__}.facetissue_addon.errors", fromlist=["x"]).FaceTissueError
+    with pytest.raises(err, match="not a landmark file"):
+        pipeline().read_landmarks(str(bad))
+
+
+@pytest.mark.skipif(not IN_REAL_BLENDER, reason="blender --command needs the Blender "
+                    "application (make test-blender)")
+def test_blender_command_line(face_obj, tmp_path):
+    path, _obj, _lps = face_obj
+    nrrd = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
+    out = tmp_path / "headsq.blend"
+    cmd = [os.environ.get("FACETISSUE_BLENDER", "blender"), "-b", "--factory-startup",
+           "--command", "facetissue", "run", "--ct", str(nrrd), "--face", str(path),
+           "--out", str(out), "--export", str(tmp_path / "headsq.feb")]
+    env = dict(os.environ)
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    print(run.stdout[-2000:], run.stderr[-2000:], file=sys.stderr)
+    assert run.returncode == 0 and out.exists() and (tmp_path / "headsq.feb").exists()
+    assert "[8/8]" in run.stdout
+    bad = subprocess.run(cmd[:6] + ["run", "--ct", str(tmp_path / "none"), "--face", str(path),
+                                    "--out", str(out)], capture_output=True, text=True,
+                         timeout=300, env=env)
+    assert bad.returncode != 0 and "failed" in bad.stdout
