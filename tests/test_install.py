@@ -26,7 +26,8 @@ def test_zip_installs_enables_imports_and_uninstalls(tmp_path):
     with zipfile.ZipFile(zip_path) as z:
         names = z.namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
-    kept_out = ("tests/", "bench/", "demo/", "dist/", "tools/", "docs/", ".ci/", "README")
+    kept_out = ("tests/", "bench/", "demo/", "dist/", "tools/", "docs/", ".ci/", "README",
+                "flamenco/")
     assert not [n for n in names if n.startswith(kept_out)]
     assert any("cp311" in n for n in names) and any("cp313" in n for n in names)
     assert not any(n.startswith("wheels/numpy") for n in names)
