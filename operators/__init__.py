@@ -6,6 +6,7 @@ from . import (
     export_ops,
     handlers,
     import_ct,
+    paint_ops,
     pipeline,
     properties,
     registration_ops,
@@ -13,7 +14,8 @@ from . import (
     tissue_ops,
 )
 
-_modules = (properties, import_ct, skull_surface, registration_ops, tissue_ops, export_ops)
+_modules = (properties, import_ct, skull_surface, paint_ops, registration_ops, tissue_ops,
+            export_ops)
 classes = tuple(c for m in _modules for c in m.classes)
 
 
@@ -32,6 +34,7 @@ def unregister():
     while _cli:
         bpy.utils.unregister_cli_command(_cli.pop())
     tissue_ops.cache.clear()
+    paint_ops.unregister()
     handlers.unregister()
     properties.unregister()
     for cls in reversed(classes):

@@ -92,6 +92,8 @@ class FaceTissueSettings(bpy.types.PropertyGroup):
     bad_mask: PointerProperty(
         name="Bad Mask", type=bpy.types.Image,
         description="Black cells are rejected and recomputed from their neighbours")
+    painting: BoolProperty(name="Painting", default=False,
+                           description="The masks are being painted (Paint Masks)")
     paint_mask: EnumProperty(
         name="Paint", default='BAD', update=_paint_mask_changed,
         items=[('BAD', "Bad Mask", "Paint black where the skull's value is to be recomputed"),

@@ -4,8 +4,41 @@ import bpy
 
 from . import ct_panel, export_panel, registration_panel, skull_panel, tissue_panel
 
-classes = (ct_panel.classes + skull_panel.classes + registration_panel.classes
-           + tissue_panel.classes + export_panel.classes)
+
+class FACETISSUE_MT_add(bpy.types.Menu):
+    """Every step of Face Tissue, in order (also found by F3 search)"""
+
+    bl_idname = "FACETISSUE_MT_add"
+    bl_label = "Face Tissue"
+
+    def draw(self, _context):
+        layout = self.layout
+        layout.operator("facetissue.import_ct", text="1 CT Volume...", icon='IMPORT')
+        layout.separator()
+        layout.operator("facetissue.height_map", text="2 Skull Height Map")
+        layout.operator("facetissue.new_masks")
+        layout.operator("facetissue.suggest_bad_mask")
+        layout.operator("facetissue.paint_masks")
+        layout.operator("facetissue.build_exo_surface", text="Exo-surface")
+        layout.separator()
+        layout.operator("facetissue.landmark_add", text="3 Landmark Pair")
+        layout.operator("facetissue.align_landmarks")
+        layout.operator("facetissue.refine_icp")
+        layout.separator()
+        layout.operator("facetissue.build_tissue", text="4 Tissue")
+        layout.operator("facetissue.set_thickness")
+        layout.operator("facetissue.check_prisms")
+        layout.operator("facetissue.fix_inverted")
+        layout.separator()
+        layout.operator("facetissue.export_tissue", text="5 Export Tissue...", icon='EXPORT')
+
+
+classes = ct_panel.classes + skull_panel.classes + registration_panel.classes \
+    + tissue_panel.classes + export_panel.classes + (FACETISSUE_MT_add,)
+
+
+def menu_add(self, _context):
+    self.layout.menu(FACETISSUE_MT_add.bl_idname, icon='MOD_SOLIDIFY')
 
 
 def menu_import(self, _context):
@@ -19,6 +52,7 @@ def menu_export(self, _context):
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
+    bpy.types.VIEW3D_MT_add.append(menu_add)
     bpy.types.TOPBAR_MT_file_import.append(menu_import)
     bpy.types.TOPBAR_MT_file_export.append(menu_export)
     registration_panel.register()
@@ -28,5 +62,6 @@ def unregister():
     registration_panel.unregister()
     bpy.types.TOPBAR_MT_file_export.remove(menu_export)
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    bpy.types.VIEW3D_MT_add.remove(menu_add)
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

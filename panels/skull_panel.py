@@ -28,6 +28,10 @@ class FACETISSUE_PT_skull(SidebarPanel, bpy.types.Panel):
         layout.prop(s, "use_mask")
         layout.prop(s, "bad_mask")
         layout.prop(s, "paint_mask", expand=True)
+        row = layout.row()
+        row.enabled = s.height_map is not None
+        row.operator("facetissue.paint_masks", icon='BRUSH_DATA', depress=s.painting,
+                     text="Back from Painting" if s.painting else "Paint Masks")
         row = layout.row(align=True)
         row.enabled = s.height_map is not None
         row.operator("facetissue.build_exo_surface", text="Build (Badness)").fill = 'BADNESS'

@@ -38,6 +38,18 @@ def view3d():
     raise RuntimeError("no 3D viewport in the startup file")
 
 
+def scroll_sidebar(steps):
+    """Mouse wheel over the Face Tissue tab: down for steps > 0."""
+    win, area, _region = view3d()
+    sidebar = next(r for r in area.regions if r.type == 'UI')
+    x, y = sidebar.x + sidebar.width // 2, sidebar.y + sidebar.height // 2
+    win.event_simulate(type='MOUSEMOVE', value='NOTHING', x=x, y=y)
+    kind = 'WHEELDOWNMOUSE' if steps > 0 else 'WHEELUPMOUSE'
+    for _ in range(abs(steps)):
+        win.event_simulate(type=kind, value='PRESS', x=x, y=y)
+        win.event_simulate(type=kind, value='RELEASE', x=x, y=y)
+
+
 def snapshot():
     s = bpy.context.scene
     return (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.collections),
@@ -187,21 +199,22 @@ def paint_step():
             bpy.context.view_layer.objects.active = skull
             bpy.ops.view3d.view_axis(type='FRONT')
             bpy.ops.view3d.view_selected()
-            bpy.ops.object.mode_set(mode='TEXTURE_PAINT')
+            state["areas"] = len(win.screen.areas)
+            # One click: Image Editors with the mask and the map, Texture Paint, black brush.
+            check(bpy.ops.facetissue.paint_masks() == {'FINISHED'}, "Paint Masks runs")
+        check(skull.mode == 'TEXTURE_PAINT', "the skull is in Texture Paint")
+        editors = [a for a in win.screen.areas if a.type == 'IMAGE_EDITOR']
+        shown = {a.spaces.active.image for a in editors}
+        print(f"GUI-NOTE areas {state['areas']} -> {len(win.screen.areas)}, image editors "
+              f"show {[i.name if i else None for i in shown]}")
+        check(len(editors) >= 2 and {s.bad_mask, s.height_map} <= shown,
+              "the mask and the height map open in Image Editors")
         paint = bpy.context.scene.tool_settings.image_paint
-        paint.mode = 'MATERIAL'
-        if paint.brush is None:  # no brush assets (Debian's 4.3): a local one, as an asset
-            brush = bpy.data.brushes.new("FT Mask Brush", mode='TEXTURE_PAINT')
-            brush.asset_mark()
-            with bpy.context.temp_override(window=win, area=area, region=region):
-                bpy.ops.brush.asset_activate(asset_library_type='LOCAL',
-                                             relative_asset_identifier="Brush/FT Mask Brush")
         brush = paint.brush
-        check(brush is not None, "a paint brush is active")
+        check(brush is not None and tuple(brush.color) == (0.0, 0.0, 0.0),
+              "a black brush is active")
         if brush is not None:
-            brush.color = (0.0, 0.0, 0.0)
             brush.size = 40
-            brush.strength = 1.0
         state["white"] = int((np.array(s.bad_mask.pixels[:])[0::4] < 0.5).sum())
         return 0.5
     if state["ticks"] == 2:
@@ -223,10 +236,13 @@ def paint_step():
         print(f"GUI-NOTE a simulated stroke changed {black - state['white']} mask cells")
         check(black > state["white"] + 50, "a brush stroke on the skull paints the bad mask")
         with bpy.context.temp_override(window=win, area=area, region=region):
-            bpy.ops.object.mode_set(mode='OBJECT')
+            check(bpy.ops.facetissue.paint_masks() == {'FINISHED'}, "a second click goes back")
+        check(s.ct_bone.mode == 'OBJECT' and len(win.screen.areas) == state["areas"]
+              and not s.painting, "back: Object Mode, the Image Editors closed")
         s.face = s.ct_bone  # any other mesh: the pairs only have to be drawn
         for i in (0, 100, 200):
             bpy.ops.facetissue.landmark_add(source_index=i, target_index=i)
+        scroll_sidebar(10)  # down to the Registration panel
         return 0.5
     if state["ticks"] == 4:
         from bl_ext.user_default.facetissue.panels import registration_panel
@@ -258,6 +274,11 @@ def tissue_step():
         face = bpy.data.objects.new("Face", md.mesh_from_arrays("Face", sv[used], remap[front]))
         bpy.context.scene.collection.objects.link(face)
         s.face = face
+        for i in (0, len(used) // 2, len(used) - 1):  # the face is the skin's own front
+            bpy.ops.facetissue.landmark_add(source_index=i, target_index=int(used[i]))
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            check(bpy.ops.facetissue.align_landmarks(mode='SIMILARITY') == {'FINISHED'},
+                  "Align from Pairs runs")
         s.max_thickness = 0.02
         with bpy.context.temp_override(window=win, area=area, region=region):
             check(bpy.ops.facetissue.build_tissue(max_thickness=s.max_thickness,
@@ -323,6 +344,14 @@ def tissue_step():
             check(bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'},
                   "Fix Inverted (local) runs")
         print(f"GUI-NOTE {s.tissue_report}")
+        path = os.path.join(tempfile.mkdtemp(), "tissue.feb")
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            check(bpy.ops.facetissue.export_tissue(filepath=path, allow_inverted=True)
+                  == {'FINISHED'} and os.path.getsize(path) > 1000, "Export writes a .feb")
+        scroll_sidebar(20)  # down to the Export panel
+        return 0.5
+    if state["ticks"] == 7:
+        screenshot("gui_export_panel.png")
         finish(1 if failures else 0)
     return 0.2
 

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -95,15 +96,20 @@ def test_blender_command_line(face_obj, tmp_path):
     path, _obj, _lps = face_obj
     nrrd = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
     out = tmp_path / "headsq.blend"
-    cmd = [os.environ.get("FACETISSUE_BLENDER", "blender"), "-b", "--factory-startup",
-           "--command", "facetissue", "run", "--ct", str(nrrd), "--face", str(path),
+    import bpy
+
+    # A new Blender enables the extension from the saved preferences (of the throwaway
+    # profile the session installed it into); not --factory-startup, which skips them.
+    assert os.environ["HOME"].startswith(tempfile.gettempdir()), "not a throwaway profile"
+    bpy.ops.wm.save_userpref()
+    cmd = [bpy.app.binary_path, "-b", "--command", "facetissue", "run", "--ct", str(nrrd), "--face", str(path),
            "--out", str(out), "--export", str(tmp_path / "headsq.feb")]
     env = dict(os.environ)
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     print(run.stdout[-2000:], run.stderr[-2000:], file=sys.stderr)
     assert run.returncode == 0 and out.exists() and (tmp_path / "headsq.feb").exists()
     assert "[8/8]" in run.stdout
-    bad = subprocess.run(cmd[:6] + ["run", "--ct", str(tmp_path / "none"), "--face", str(path),
+    bad = subprocess.run(cmd[:4] + ["run", "--ct", str(tmp_path / "none"), "--face", str(path),
                                     "--out", str(out)], capture_output=True, text=True,
                          timeout=300, env=env)
     assert bad.returncode != 0 and "failed" in bad.stdout
