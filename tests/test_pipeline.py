@@ -102,8 +102,8 @@ def test_blender_command_line(face_obj, tmp_path):
     # profile the session installed it into); not --factory-startup, which skips them.
     assert os.environ["HOME"].startswith(tempfile.gettempdir()), "not a throwaway profile"
     bpy.ops.wm.save_userpref()
-    cmd = [bpy.app.binary_path, "-b", "--command", "facetissue", "run", "--ct", str(nrrd), "--face", str(path),
-           "--out", str(out), "--export", str(tmp_path / "headsq.feb")]
+    cmd = [bpy.app.binary_path, "-b", "--command", "facetissue", "run", "--ct", str(nrrd),
+           "--face", str(path), "--out", str(out), "--export", str(tmp_path / "headsq.feb")]
     env = dict(os.environ)
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     print(run.stdout[-2000:], run.stderr[-2000:], file=sys.stderr)
