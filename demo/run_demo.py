@@ -221,6 +221,27 @@ def mediapipe_step(bpy, ext):
     bpy.ops.wm.save_as_mainfile(filepath=str(OUT / "facetissue_mediapipe.blend"))
 
 
+def siemens_step(bpy, ext):
+    """The headless pipeline on the real Siemens series with MediaPipe's face, by ICP."""
+    if not (SIEMENS.exists() and MEDIAPIPE_OBJ.exists()):
+        print("demo: the Siemens series or the MediaPipe face is not in ../shared/data, "
+              "skipped")
+        return
+    pipeline = importlib.import_module(f"{ext.__name__}.operators.pipeline")
+    t = time.perf_counter()
+    r = pipeline.run_pipeline(str(SIEMENS), str(MEDIAPIPE_OBJ), str(OUT / "siemens.blend"),
+                              str(OUT / "siemens_tissue.vtu"), max_thickness=0.03)
+    print(f"demo: Siemens pipeline in {time.perf_counter() - t:.1f} s: {r['registration']}; "
+          f"{r['tissue']}; {r['fix']}")
+    s = bpy.context.scene.facetissue
+    a = math.radians(30)
+    cam = frame_camera(bpy, [s.ct_skin], (-math.sin(a), math.cos(a), -0.1), "Siemens camera")
+    for obj in bpy.context.scene.objects:
+        obj.hide_render = obj not in (s.tissue, s.ct_bone)
+    render(bpy, cam, OUT / "siemens_tissue.png", 'VERTEX')
+
+
+SIEMENS = ROOT.parent / "shared" / "data" / "ct-phantom-siemens-dicom" / "dicom"
 SKULL_OBJ = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
 MEDIAPIPE_OBJ = ROOT.parent / "shared" / "data" / "face-mediapipe-canonical" / \
     "canonical_face_model.obj"
@@ -309,6 +330,8 @@ def main():
           f"{len(skin.data.polygons):,} triangles)")
     real_skull_step(bpy, ext, args.fill)
     mediapipe_step(bpy, ext)
+    if not args.ct:
+        siemens_step(bpy, ext)
     ext.unregister()
 
 
