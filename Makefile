@@ -55,6 +55,8 @@ build: venv
 bench: venv
 	$(PY) -m pip install --quiet -r bench/requirements.txt -c constraints.txt
 	$(PY) bench/bench_ct_import.py
+	$(PY) bench/bench_height_map.py
+	$(PY) bench/bench_tissue.py
 
 lint: venv
 	$(PY) -m ruff check .

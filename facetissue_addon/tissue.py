@@ -225,6 +225,10 @@ def thickness_from_rays(seed: SeedSurface, rays: RayHits, max_thickness: float =
             capped = int(np.count_nonzero(values[given] > max_thickness))
             values[given] = np.minimum(values[given], max_thickness)
     bad = (reason != HIT) & (reason != USER)
+    if not (~bad).any() and (reason == TOO_THICK).any():
+        raise FaceTissueError(
+            f"every hit is thicker than the maximum thickness ({max_thickness * 1000:.1f} mm; "
+            f"the thinnest is {values[reason == TOO_THICK].min() * 1000:.1f} mm): raise it")
     if not (~bad).any():
         raise FaceTissueError(
             "no ray from the face reaches the front of the wall (and no thickness is set by "

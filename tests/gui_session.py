@@ -178,6 +178,8 @@ def step():
         return paint_step()
     if phase == "tissue":
         return tissue_step()
+    if phase == "undo-steps":
+        return undo_steps()
     return None
 
 
@@ -352,8 +354,59 @@ def tissue_step():
         return 0.5
     if state["ticks"] == 7:
         screenshot("gui_export_panel.png")
-        finish(1 if failures else 0)
+        state["phase"], state["ticks"] = "undo-steps", 0
     return 0.2
+
+
+def _nudge_face():
+    bpy.context.scene.facetissue.face.location.x += 0.01  # something for the fit to undo
+    bpy.context.view_layer.update()  # matrix_world follows the location
+
+
+UNDO_STEPS = [
+    # (what, set-up, operator call, what to look at). The operator's second argument asks
+    # for an undo step, as a click in the UI makes one; plain script calls make none.
+    ("Build Exo-surface", None,
+     lambda: bpy.ops.facetissue.build_exo_surface('EXEC_DEFAULT', True, fill='BADNESS'),
+     lambda s: s.exo_surface.get("ft_fill")),
+    ("Build Tissue", None,
+     lambda: bpy.ops.facetissue.build_tissue('EXEC_DEFAULT', True, max_thickness=0.016),
+     lambda s: round(max(a.value for a in s.tissue.data.attributes["thickness"].data), 6)),
+    ("Align from Pairs", _nudge_face,
+     lambda: bpy.ops.facetissue.align_landmarks('EXEC_DEFAULT', True, mode='RIGID'),
+     lambda s: tuple(round(v, 9) for row in s.face.matrix_world for v in row)),
+]
+
+
+def undo_steps():
+    """Each step's operator, then one undo: the scene is as before the step."""
+    win, area, region = view3d()
+    s = bpy.context.scene.facetissue
+    k, phase = divmod(state["ticks"] - 1, 3)
+    if k >= len(UNDO_STEPS):
+        finish(1 if failures else 0)
+        return None
+    what, prepare, run, look = UNDO_STEPS[k]
+    with bpy.context.temp_override(window=win, area=area, region=region):
+        if phase == 0:
+            if prepare is not None:
+                prepare()
+            state["before"] = look(s)
+            # Script calls made since the last undo step are not in the undo history;
+            # an artist's clicks are. Mark where the scene is now, as a click would.
+            bpy.ops.ed.undo_push(message=f"before {what}")
+            check(run() == {'FINISHED'}, f"{what} runs")
+            state["after"] = look(bpy.context.scene.facetissue)
+        elif phase == 1:
+            bpy.ops.ed.undo()
+        else:
+            now = look(bpy.context.scene.facetissue)
+            if not (state["after"] != state["before"] and now == state["before"]):
+                print(f"GUI-NOTE {what}: before {str(state['before'])[:80]}, after "
+                      f"{str(state['after'])[:80]}, after undo {str(now)[:80]}")
+            check(state["after"] != state["before"] and now == state["before"],
+                  f"one undo takes {what} back")
+    return 0.5
 
 
 bpy.ops.extensions.package_install_files(filepath=os.path.abspath(zip_path), repo="user_default",

@@ -77,6 +77,16 @@ def test_landmarks_and_a_folder_of_scans(bpy_scene, phantom_dicom, face_obj, tmp
     assert code == 1  # one of the two failed
     assert (out / "phantom.blend").exists() and (out / "phantom.csv").exists()
     assert not (out / "broken.blend").exists()
+    # Reopened: the pairs, the masks, the tissue's attributes are all there.
+    import bpy
+
+    bpy.ops.wm.open_mainfile(filepath=str(out / "phantom.blend"))
+    s = bpy.context.scene.facetissue
+    assert len(s.landmarks) == 6 and all(lm.residual >= 0 for lm in s.landmarks)
+    assert s.bad_mask.size[:] == s.height_map.size[:] and s.bad_mask.packed_file is not None
+    names = {a.name for a in s.tissue.data.attributes}
+    assert {"thickness", "ft_reason", "prism_inverted", "thickness_color"} <= names
+    assert "thickness" in {a.name for a in s.face.data.attributes}
     assert pipeline().main(["run", "--ct", str(tmp_path / "nothing"), "--face", str(path),
                             "--out", str(tmp_path / "x.blend")]) == 1
     assert pipeline().main(["run", "--face", str(path)]) == 2  # argparse: missing --ct

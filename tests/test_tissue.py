@@ -90,6 +90,8 @@ def test_max_thickness_rejects_and_nothing_thicker_remains():
     user = np.full(len(verts), 0.05)  # the artist asks for more than the maximum: capped
     capped = build((verts, tris), plane_wall(), max_thickness=0.02, user=user)
     assert capped.thickness.capped == len(verts) and capped.thickness.values.max() <= 0.02
+    with pytest.raises(core.errors.FaceTissueError, match="every hit is thicker"):
+        build((verts, tris), plane_wall(), max_thickness=0.005)
 
 
 def test_back_of_the_wall_is_rejected():
