@@ -13,12 +13,14 @@ within 1.5x of the faster of the two. Each time is the best of three runs.
 import argparse
 import pathlib
 import sys
-import time
 
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT / "bench"))
+from timing import best_of  # noqa: E402
+
 SKULL = ROOT.parent / "shared" / "data" / "skull-yahoojapan" / "skull.obj"
 
 
@@ -54,14 +56,6 @@ def main():
     obj = bpy.data.objects.new("Skull", me)
     bpy.context.scene.collection.objects.link(obj)
     bpy.context.scene.facetissue.skull = obj
-
-    def best_of(fn, repeats=3):
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t)
-        return min(times)
 
     op_time = best_of(lambda: bpy.ops.facetissue.height_map(
         resolution_theta=args.cells, resolution_height=args.cells))
