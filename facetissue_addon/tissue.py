@@ -13,7 +13,6 @@ pointing out of the face (away from the skull).
 
 import gc
 from dataclasses import dataclass
-from operator import itemgetter
 
 import numpy as np
 
@@ -115,27 +114,35 @@ class RayHits:
     back_facing: np.ndarray  # (N,) bool: the first hit is on the back of the wall
 
 
+_NO_HIT = (float("nan"), 0.0, 0.0, 0.0)
+
+
 def cast_rays(seed: SeedSurface, bvh) -> RayHits:
     """One ``BVHTree.ray_cast`` per vertex along its negative normal.
 
     Back-facing (section 5.1 step 4): the angle between the ray and the outward
     normal of the triangle it hits is 90 degrees or less.
     """
-    origins = seed.vertices.tolist()
-    directions = (-seed.normals).tolist()
-    # The hits are tuples the garbage collector would scan again and again as they pile up.
+    ray_cast = bvh.ray_cast
+
+    def one(origin, direction):
+        # Floats only: keeping every hit's Vectors alive costs more than the casting.
+        h = ray_cast(origin, direction)
+        n = h[1]
+        return _NO_HIT if n is None else (h[3], n[0], n[1], n[2])
+
+    # The lists are objects the garbage collector would scan again and again as they
+    # pile up: it is off while they are made.
     collecting = gc.isenabled()
     gc.disable()
     try:
-        hits = list(map(bvh.ray_cast, origins, directions))
-        distance = np.array(list(map(itemgetter(3), hits)), np.float64)  # None: nan
-        hit = ~np.isnan(distance)
-        normals = np.zeros((len(hits), 3))
-        normals[hit] = np.fromiter((c for h in hits if h[1] is not None for c in h[1]),
-                                   np.float64, 3 * int(hit.sum())).reshape(-1, 3)
+        rows = list(map(one, seed.vertices.tolist(), (-seed.normals).tolist()))
     finally:
         if collecting:
             gc.enable()
+    table = np.array(rows, np.float64).reshape(-1, 4)
+    distance, normals = table[:, 0].copy(), table[:, 1:]
+    hit = ~np.isnan(distance)
     distance[~hit] = np.inf
     back = hit & (np.einsum("ij,ij->i", normals, -seed.normals) >= 0)
     undefined = np.linalg.norm(seed.normals, axis=1) == 0  # a vertex of no triangle
