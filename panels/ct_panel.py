@@ -2,7 +2,7 @@
 
 import bpy
 
-from .sidebar import SidebarPanel
+from .sidebar import SidebarPanel, next_step
 
 
 class FACETISSUE_PT_ct(SidebarPanel, bpy.types.Panel):
@@ -36,6 +36,8 @@ class FACETISSUE_PT_ct(SidebarPanel, bpy.types.Panel):
                 box.label(text=f"{obj.name}: {len(obj.data.polygons):,} triangles")
         if settings.ct_report:
             box.label(text=settings.ct_report, icon='INFO')
+        next_step(layout, "2 Skull Surface",
+                  [] if (settings.skull or settings.ct_bone) else ["import a CT or pick a skull"])
 
 
 classes = (FACETISSUE_PT_ct,)

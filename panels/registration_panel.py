@@ -7,7 +7,7 @@ from bpy_extras.view3d_utils import location_3d_to_region_2d
 from gpu_extras.batch import batch_for_shader
 from mathutils import Vector
 
-from .sidebar import SidebarPanel
+from .sidebar import SidebarPanel, next_step
 
 
 class FACETISSUE_UL_landmarks(bpy.types.UIList):
@@ -51,6 +51,9 @@ class FACETISSUE_PT_registration(SidebarPanel, bpy.types.Panel):
         layout.prop(s, "show_landmarks")
         if s.registration_report:
             layout.label(text=s.registration_report, icon='INFO')
+        next_step(layout, "4 Tissue", [what for what, ok in (
+            ("pick the face", s.face is not None),
+            ("build the exo-surface", s.exo_surface is not None)) if not ok])
 
 
 def _pair_positions(context):

@@ -2,7 +2,7 @@
 
 import bpy
 
-from .sidebar import SidebarPanel
+from .sidebar import SidebarPanel, next_step
 
 
 class FACETISSUE_PT_skull(SidebarPanel, bpy.types.Panel):
@@ -39,6 +39,8 @@ class FACETISSUE_PT_skull(SidebarPanel, bpy.types.Panel):
         layout.prop(s, "exo_surface", text="Exo-surface")
         if s.exo_surface is not None:
             layout.label(text=f"{len(s.exo_surface.data.polygons):,} triangles", icon='INFO')
+        next_step(layout, "3 Registration",
+                  [] if s.exo_surface else ["build the exo-surface"])
 
 
 classes = (FACETISSUE_PT_skull,)

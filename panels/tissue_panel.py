@@ -3,7 +3,7 @@
 import bpy
 
 from ..operators.properties import SWATCHES
-from .sidebar import SidebarPanel
+from .sidebar import SidebarPanel, next_step
 
 
 class FACETISSUE_PT_tissue(SidebarPanel, bpy.types.Panel):
@@ -55,6 +55,7 @@ class FACETISSUE_PT_tissue(SidebarPanel, bpy.types.Panel):
                 col.label(text=part, icon='INFO' if k == 0 else 'BLANK1')
         if s.tissue is not None:
             self.draw_scale(layout, s)
+        next_step(layout, "5 Export", [] if s.tissue else ["build the tissue"])
 
     @staticmethod
     def draw_scale(layout, s):
