@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import FaceTissueError
+from .tissue import topology
 
 FORMATS = {
     ".vtu": "VTK XML unstructured grid (ParaView)",
@@ -241,13 +242,6 @@ class MassSpring:
     damping: float
 
 
-def _edges(triangles: np.ndarray, n: int) -> np.ndarray:
-    t = np.asarray(triangles, np.int64)
-    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-    key = np.unique(np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1]))
-    return np.stack([key // n, key % n], axis=1)
-
-
 def mass_spring(model: TissueModel, params: MassSpringParameters) -> MassSpring:
     n = model.n
     f = params.fascia_fraction
@@ -265,7 +259,7 @@ def mass_spring(model: TissueModel, params: MassSpringParameters) -> MassSpring:
         volume = np.abs(wedge_volumes(positions, wedges))
         for k in range(6):
             masses += np.bincount(wedges[:, k], params.density * volume / 6.0, 3 * n)
-    edges = _edges(t, n)
+    edges = topology(t, n).edges
     i, j = edges[:, 0], edges[:, 1]
     groups = [
         ("epidermis", np.stack([skin[i], skin[j]], 1)),

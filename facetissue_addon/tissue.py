@@ -55,6 +55,12 @@ class Topology:
     cols: np.ndarray
     boundary: np.ndarray  # (B, 2) edges of one triangle only, in that triangle's winding
 
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2) every edge once, smaller vertex first."""
+        half = len(self.rows) // 2
+        return np.stack([self.rows[:half], self.cols[:half]], axis=1)
+
 
 def topology(triangles: np.ndarray, n: int) -> Topology:
     t = np.asarray(triangles, np.int64)
@@ -240,8 +246,6 @@ def thickness_from_rays(seed: SeedSurface, rays: RayHits, max_thickness: float =
         raise FaceTissueError(
             "no ray from the face reaches the front of the wall (and no thickness is set by "
             "hand): is the face registered onto the skull, outside its exo-surface?")
-    if fill not in FILLS:
-        raise FaceTissueError(f"unknown fill {fill!r}: use one of {', '.join(FILLS)}")
     values, unreached = fill_from_neighbours(seed, values, bad, fill)
     if unreached.any():
         # Pieces of face with no good vertex at all: the typical thickness is the best guess.
@@ -500,7 +504,6 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         inv = remaining()
     original = _pillar_lengths(outer, inner)
     steps = int(np.ceil(np.log(max(shortest, 1e-3)) / np.log(0.9)))
-    normals = None
     for straighten in (False, True):
         if straighten and inv.any():
             # Face corners that still point the wrong way: no shortening mends those, a

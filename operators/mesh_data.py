@@ -27,6 +27,22 @@ def mesh_vertices(me: bpy.types.Mesh) -> np.ndarray:
     return co.reshape(-1, 3)
 
 
+def to_world(obj, local: np.ndarray) -> np.ndarray:
+    """Points in the object's coordinates to world space (float64)."""
+    m = np.array(obj.matrix_world)
+    return np.asarray(local, np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
+def to_local(obj, world: np.ndarray) -> np.ndarray:
+    """World points to the object's coordinates."""
+    inv = np.linalg.inv(np.array(obj.matrix_world))
+    return np.asarray(world, np.float64) @ inv[:3, :3].T + inv[:3, 3]
+
+
+def world_vertices(obj) -> np.ndarray:
+    return to_world(obj, mesh_vertices(obj.data))
+
+
 def mesh_triangles(me: bpy.types.Mesh) -> np.ndarray:
     """(F, 3) vertex indices; the mesh must be all triangles."""
     me.calc_loop_triangles()

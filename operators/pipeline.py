@@ -28,7 +28,7 @@ import numpy as np
 from ..facetissue_addon import obj as objio
 from ..facetissue_addon.errors import FaceTissueError
 from ..facetissue_addon.export import FORMATS
-from .mesh_data import mesh_from_arrays, mesh_vertices
+from .mesh_data import mesh_from_arrays, mesh_vertices, world_vertices
 
 SCAN_FILES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".tif", ".tiff")
 
@@ -90,8 +90,7 @@ def _nearest(points: np.ndarray, to: np.ndarray) -> np.ndarray:
 def centre_on_skin(face, skin) -> None:
     """A start for ICP: the face's middle on the front of the skin, tips level."""
     fv = mesh_vertices(face.data).astype(np.float64)
-    m = np.array(skin.matrix_world)
-    sv = mesh_vertices(skin.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    sv = world_vertices(skin)
     front = sv[sv[:, 1] < np.percentile(sv[:, 1], 10)]  # the face looks along -Y
     offset = np.array([front[:, 0].mean() - fv[:, 0].mean(), sv[:, 1].min() - fv[:, 1].min(),
                        front[:, 2].mean() - fv[:, 2].mean()])
@@ -135,9 +134,7 @@ def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
     step(5, "registration " + (f"from {landmarks}" if landmarks else "by ICP from a centred start"))
     if landmarks:
         face_pts, ct_mm = read_landmarks(landmarks)
-        skin = s.ct_skin
-        m = np.array(skin.matrix_world)
-        sv = mesh_vertices(skin.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        sv = world_vertices(s.ct_skin)
         for i, j in zip(_nearest(raw, face_pts), _nearest(sv, ct_mm / 1000.0)):
             _call(bpy.ops.facetissue.landmark_add, "landmark pair", source_index=int(i),
                   target_index=int(j))
@@ -168,11 +165,8 @@ def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
 
 def find_scans(folder: str) -> list[str]:
     """One scan per subfolder or scan file; a folder of DICOM slices is one scan."""
-    entries = sorted(os.listdir(folder))
-    scans = [os.path.join(folder, e) for e in entries
-             if os.path.isdir(os.path.join(folder, e))
-             or e.lower().endswith(SCAN_FILES)]
-    return scans
+    paths = (os.path.join(folder, e) for e in sorted(os.listdir(folder)))
+    return [p for p in paths if os.path.isdir(p) or p.lower().endswith(SCAN_FILES)]
 
 
 def _export_path(export: str | None, out_dir: str, name: str) -> str | None:
@@ -247,10 +241,7 @@ def parser() -> argparse.ArgumentParser:
 
 def is_scan_folder(path: str) -> bool:
     """A folder of scans, not a DICOM series: it has subfolders or scan files."""
-    if not os.path.isdir(path):
-        return False
-    return any(os.path.isdir(os.path.join(path, e)) or e.lower().endswith(SCAN_FILES)
-               for e in os.listdir(path))
+    return os.path.isdir(path) and bool(find_scans(path))
 
 
 def main(argv: list[str]) -> int:

@@ -8,7 +8,7 @@ from mathutils import Matrix
 from ..facetissue_addon import registration as reg
 from ..facetissue_addon.errors import FaceTissueError
 from .jobs import reports_errors
-from .mesh_data import mesh_triangles, mesh_vertices
+from .mesh_data import mesh_triangles, mesh_vertices, world_vertices
 
 MODE_ITEMS = [
     ('RIGID', "Rigid", "Rotation and translation"),
@@ -41,16 +41,11 @@ def _selected_vertex(obj) -> int:
     return int(idx[0])
 
 
-def _world(obj, local: np.ndarray) -> np.ndarray:
-    m = np.array(obj.matrix_world)
-    return local @ m[:3, :3].T + m[:3, 3]
-
-
 def pair_points(context):
     """Enabled pairs as (face local points, CT world points, their list indices)."""
     face, skin = face_and_skin(context)
     fv = mesh_vertices(face.data).astype(np.float64)
-    sv = _world(skin, mesh_vertices(skin.data).astype(np.float64))
+    sv = world_vertices(skin)
     src, dst, rows = [], [], []
     for k, lm in enumerate(context.scene.facetissue.landmarks):
         if not lm.enabled:
@@ -184,7 +179,7 @@ class FACETISSUE_OT_refine_icp(bpy.types.Operator):
     def execute(self, context):
         s = context.scene.facetissue
         face, skin = face_and_skin(context)
-        sv = _world(skin, mesh_vertices(skin.data).astype(np.float64))
+        sv = world_vertices(skin)
         nearest = reg.bvh_nearest(sv, mesh_triangles(skin.data))
         start = np.array(face.matrix_world)
         result = reg.refine_icp(mesh_vertices(face.data).astype(np.float64), start,

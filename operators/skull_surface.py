@@ -8,7 +8,7 @@ from ..facetissue_addon import heightmap as hm
 from ..facetissue_addon.errors import FaceTissueError
 from ..facetissue_addon.volume import available_memory
 from .jobs import reports_errors
-from .mesh_data import mesh_from_arrays, mesh_triangles, mesh_vertices
+from .mesh_data import mesh_from_arrays, mesh_triangles, world_vertices
 
 HEIGHT_MAP_NAME = "FT Height Map"
 USE_MASK_NAME = "FT Use Mask"
@@ -31,9 +31,7 @@ def world_mesh(obj) -> tuple[np.ndarray, np.ndarray]:
     me = obj.data
     if len(me.polygons) == 0:
         raise FaceTissueError(f"{obj.name}: the skull mesh has no faces")
-    v = mesh_vertices(me).astype(np.float64)
-    m = np.array(obj.matrix_world)
-    return v @ m[:3, :3].T + m[:3, 3], mesh_triangles(me)
+    return world_vertices(obj), mesh_triangles(me)
 
 
 def frame_of(image) -> hm.CylinderFrame:
@@ -147,9 +145,7 @@ class FACETISSUE_OT_height_map(bpy.types.Operator):
 def cylinder_uvs(obj, frame: hm.CylinderFrame):
     """A UV map on the skull that matches the height map, for painting masks on it."""
     me = obj.data
-    v = mesh_vertices(me).astype(np.float64)
-    m = np.array(obj.matrix_world)
-    w = v @ m[:3, :3].T + m[:3, 3]
+    w = world_vertices(obj)
     loops = np.empty(len(me.loops), np.int32)
     me.loops.foreach_get("vertex_index", loops)
     p = w[loops]

@@ -20,6 +20,9 @@ from .mesh_data import (
     mesh_vertices,
     set_attribute,
     set_colours,
+    to_local,
+    to_world,
+    world_vertices,
 )
 
 TISSUE_NAME = "FT Tissue"
@@ -39,11 +42,6 @@ FIX_ITEMS = [
 
 
 # -- reading the scene ---------------------------------------------------------------------
-
-def _world(obj, local: np.ndarray) -> np.ndarray:
-    m = np.array(obj.matrix_world)
-    return local.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-
 
 def _crc(*arrays) -> int:
     crc = 0
@@ -72,7 +70,7 @@ def face_arrays(face):
     me = face.data
     if len(me.polygons) == 0:
         raise FaceTissueError(f"{face.name} has no polygons: a tissue needs face triangles")
-    return _world(face, mesh_vertices(me)), mesh_triangles(me).astype(np.int64)
+    return world_vertices(face), mesh_triangles(me).astype(np.int64)
 
 
 def problem_vertices(face, group: str) -> np.ndarray | None:
@@ -113,7 +111,7 @@ class _Cache:
         local = mesh_vertices(me)
         key = (obj.name, len(me.polygons), _crc(local, np.array(obj.matrix_world)))
         if key != self.wall_key:
-            verts = _world(obj, local)
+            verts = to_world(obj, local)
             tris = mesh_triangles(me)
             if len(tris) == 0:
                 raise FaceTissueError(f"{obj.name} has no polygons to cast rays against")
@@ -158,7 +156,7 @@ def _corner_colours(me, vertex_thickness, polygon_inverted, top, loops=None, tot
     set_colours(me, COLOUR_ATTRIBUTE, rgba)
 
 
-def write_tissue_attributes(me, thickness, reason, inverted, top, co=None, polygons=None):
+def write_tissue_attributes(me, thickness, reason, inverted, top, polygons=None):
     """Point ``thickness`` and ``ft_reason`` for the 2N vertices, face ``prism_inverted`` on
     the outer faces, the colour map with inverted prisms in red."""
     f = len(inverted)
@@ -174,6 +172,10 @@ def write_tissue_attributes(me, thickness, reason, inverted, top, co=None, polyg
     loops, totals = (None, None) if polygons is None else polygons
     _corner_colours(me, both, red, top, loops, totals)
     me["ft_scale_max"] = top
+
+
+def stamp_shape(me, co=None) -> None:
+    """Remember the vertices as an operator wrote them, to tell hand edits later."""
     me["ft_shape_crc"] = str(_crc(mesh_vertices(me) if co is None else co))
 
 
@@ -302,7 +304,8 @@ class FACETISSUE_OT_build_tissue(bpy.types.Operator):
             loops, starts = tis.tissue_polygons(seed.n, seed.triangles, seed.topology.boundary)
             totals = np.diff(np.append(starts, len(loops)))
             write_tissue_attributes(old, model.thickness.values, model.thickness.reason,
-                                    model.inverted, top, co, (loops, totals))
+                                    model.inverted, top, (loops, totals))
+            stamp_shape(old, co)
             obj.matrix_world.identity()
             return None
         loops, starts = tis.tissue_polygons(seed.n, seed.triangles, seed.topology.boundary)
@@ -311,7 +314,8 @@ class FACETISSUE_OT_build_tissue(bpy.types.Operator):
         me["ft_layout"] = layout
         totals = np.diff(np.append(starts, len(loops)))
         write_tissue_attributes(me, model.thickness.values, model.thickness.reason,
-                                model.inverted, top, co, (loops, totals))
+                                model.inverted, top, (loops, totals))
+        stamp_shape(me, co)
         kept = None
         if obj is not None:
             obj.data = me
@@ -344,7 +348,7 @@ def read_tissue(obj):
         obj.update_from_editmode()
     me = obj.data
     loops, starts = mesh_polygons(me)
-    return tis.read_prisms(_world(obj, mesh_vertices(me)), loops, starts,
+    return tis.read_prisms(world_vertices(obj), loops, starts,
                            int(me.get("ft_prisms", 0)))
 
 
@@ -372,27 +376,20 @@ def select_prisms(me, triangles, inverted):
     me.polygons.foreach_set("select", psel.astype(bool) & (totals > 0))
 
 
-def _local_to_world(obj, world_points):
-    inv = np.linalg.inv(np.array(obj.matrix_world))
-    return world_points @ inv[:3, :3].T + inv[:3, 3]
-
-
 def update_tissue(obj, outer, inner, triangles, move_inner=True):
     """Write inner points back (when they moved), recompute thickness and inversion,
     redraw the colours."""
     me = obj.data
     if move_inner:
         co = mesh_vertices(me).astype(np.float64)
-        co[len(outer):] = _local_to_world(obj, inner)
+        co[len(outer):] = to_local(obj, inner)
         me.vertices.foreach_set("co", co.astype(np.float32).ravel())
         me.update()
+        stamp_shape(me)  # a fix is an operator's edit; checking is not
     thickness = np.linalg.norm(outer - inner, axis=1)
     inverted = tis.inverted_prisms(outer, inner, triangles)
-    crc = me.get("ft_shape_crc")
     write_tissue_attributes(me, thickness, None, inverted, float(me.get("ft_scale_max", 0.0))
                             or tis.colour_scale_max(thickness))
-    if not move_inner and crc is not None:
-        me["ft_shape_crc"] = crc  # checking is not an operator's edit
     return thickness, inverted
 
 
