@@ -270,9 +270,8 @@ class FACETISSUE_OT_build_tissue(bpy.types.Operator):
                           problem=problem, user=user)
         if face.mode == 'EDIT':
             bpy.ops.object.mode_set(mode='OBJECT')
-        kept = self._write(context, model)
-        top = tis.colour_scale_max(model.thickness.values)
-        write_face_attributes(face, model.thickness.values, model.inverted, top,
+        kept = self._write(context, model)  # sets the colour scale's top
+        write_face_attributes(face, model.thickness.values, model.inverted, s.tissue_scale_max,
                               cache.face_loops(face.data))
         show_colours(context)
         s.tissue_report = model.summary
