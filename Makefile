@@ -60,6 +60,7 @@ bench: venv
 	$(PY) bench/bench_height_map.py
 	$(PY) bench/bench_tissue.py
 	$(PY) bench/bench_simulation.py
+	$(PY) bench/bench_face.py
 
 lint: venv
 	$(PY) -m ruff check .

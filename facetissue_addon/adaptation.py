@@ -33,7 +33,7 @@ import numpy as np
 from .errors import FaceTissueError
 from .geometry import closest_on_mesh
 from .progress import Progress, Step, scaled
-from .tissue import topology, vertex_normals
+from .tissue import fan_fronts, topology, vertex_normals
 
 # The stiffness values are for a face whose mean edge is REFERENCE_EDGE long: a finer
 # mesh gets a stiffer bending term, so the same schedule smooths over the same
@@ -169,33 +169,59 @@ def flipped_triangles(before: np.ndarray, after: np.ndarray, triangles: np.ndarr
 
 
 EDGE_RANGE = (0.5, 2.0)  # an adapted edge stays within this of its generic length
+FAN_FRONT = 0.05  # cosine: a vertex keeps a pillar direction this far in front of its fan
 
 
-def _unfolded(x0, x, new, tris, topo, thin, rounds: int = 10):
-    """``new``, but where it would fold a triangle or squash or stretch an edge beyond
+def _unfolded(x0, x, new, tris, topo, thin, generic_fronts, rounds: int = 10):
+    """``new``, but where it would flip a triangle, fold a vertex's fan (leave less than
+    FAN_FRONT between the best pillar direction and the most nearly edge-on of its
+    triangles, where the generic face had twice that) or squash or stretch an edge beyond
     EDGE_RANGE of the generic face's, the vertices around only part way from ``x``
-    (halved, then not moved): ``x`` does neither, so neither does the result. ``thin``:
-    the generic face's slivers (their orientation is noise)."""
+    (halved, then not moved): ``x`` does none of these, so neither does the result.
+    ``thin``: the generic face's slivers (their orientation is noise)."""
     edges = topo.edges
+    p = x0[tris]
+    generic_normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    generic_edges = np.maximum(np.linalg.norm(x0[edges[:, 0]] - x0[edges[:, 1]], axis=1), 1e-30)
     t = np.ones(len(x))
+    # A fan keeps FAN_FRONT in front of it; one the generic face has nearly folded
+    # already (a decimation's crumpled spot) is left as it is.
+    guarded = generic_fronts >= 2 * FAN_FRONT
+    held = np.full(len(x), FAN_FRONT)
+    margin, direction = fan_fronts(x, tris, enough=held, skip=thin, only=guarded)
+    front = np.minimum(held, margin) - 1e-9
+    fan_check = guarded.copy()
+    folds = np.zeros(len(x), bool)
     tri_ok, edge_ok = np.ones(len(tris), bool), np.ones(len(edges), bool)
     tri_check, edge_check = np.ones(len(tris), bool), np.ones(len(edges), bool)
     for k in range(rounds + len(x)):
         candidate = x + t[:, None] * (new - x)
         # only what a changed step can have changed is looked at again
         tc, ec = np.flatnonzero(tri_check), np.flatnonzero(edge_check)
-        tri_ok[tc] = ~(flipped_triangles(x0, candidate, tris[tc]) & ~thin[tc])
-        ratio = edge_ratios(x0, candidate, edges[ec])
+        p = candidate[tris[tc]]
+        turned = np.einsum("ij,ij->i", generic_normals[tc],
+                           np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])) <= 0
+        tri_ok[tc] = ~(turned & ~thin[tc])
+        ratio = np.linalg.norm(candidate[edges[ec, 0]] - candidate[edges[ec, 1]], axis=1) \
+            / generic_edges[ec]
         edge_ok[ec] = (ratio >= EDGE_RANGE[0]) & (ratio <= EDGE_RANGE[1])
         near = np.zeros(len(x), bool)
         near[tris[~tri_ok].ravel()] = True
         near[edges[~edge_ok].ravel()] = True
+        if not near.any() and fan_check.any():  # the dearer test once the others pass
+            folds[fan_check] = (fan_fronts(candidate, tris, direction, front, skip=thin,
+                                           only=fan_check)[0] < front)[fan_check]
+            fan_check[:] = False
+            near |= folds
         if not near.any():
             return candidate
         near[topo.cols[near[topo.rows]]] = True
         t[near] = t[near] * 0.5 if k < rounds else 0.0
         tri_check = near[tris].any(axis=1)
         edge_check = near[edges].any(axis=1)
+        changed = near.copy()  # a fan changes with any of its vertices
+        changed[topo.cols[near[topo.rows]]] = True
+        fan_check |= changed & guarded
     return x
 
 
@@ -277,6 +303,7 @@ def adapt(vertices: np.ndarray, triangles: np.ndarray, nearest: Nearest,
     cos_max = np.cos(settings.max_angle)
 
     thin = slivers(x0, tris)
+    generic_fronts = fan_fronts(x0, tris, skip=thin)[0]
     factored = (None, None)
     x = x0.copy()
     total = len(settings.stiffness) * settings.iterations
@@ -311,7 +338,7 @@ def adapt(vertices: np.ndarray, triangles: np.ndarray, nearest: Nearest,
                 new = _pcg_solve(system.tocsr(), rhs, factored[1], x)
             # A round may fold a thin part (the lips' slit, an eyelid) over itself: there
             # the vertices go only part of the way.
-            new = _unfolded(x0, x, new, tris, topo, thin)
+            new = _unfolded(x0, x, new, tris, topo, thin, generic_fronts)
             step = float(np.abs(new - x).max())
             x = new
             rounds += 1

@@ -91,6 +91,92 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 
 
+def fan_fronts(vertices: np.ndarray, triangles: np.ndarray, start: np.ndarray | None = None,
+               enough: np.ndarray | float | None = None, iterations: int = 24,
+               skip: np.ndarray | None = None, only: np.ndarray | None = None,
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """How far in front of every triangle around it a pillar at each vertex can point.
+
+    (margin (N,), direction (N, 3)): the direction and its smallest cosine to the unit
+    normals of the vertex's triangles: ``start`` (else the area-weighted normal) when
+    that is ``enough``, else the best of it and the Frank-Wolfe steps toward the point
+    of the normals' hull nearest the origin. The margin is a lower bound of the best
+    (exact as the steps converge). The best is at or below 0 where the fan folds over
+    itself: no direction is in front of all its triangles, so some prism of the vertex
+    is improper whatever its pillar. Vertices whose margin reaches ``enough`` are not
+    searched further; ``skip`` (F,) triangles (slivers, whose normal is noise) are left
+    out; ``only`` (N,) bool: the vertices to look at (the others get 1, as does a vertex
+    of no triangle).
+    """
+    v = np.asarray(vertices, np.float64)
+    tris = np.asarray(triangles, np.int64).reshape(-1, 3)
+    n = len(v)
+    if only is not None:
+        tris = tris[np.asarray(only, bool)[tris].any(axis=1)]
+        if skip is not None:
+            skip = np.asarray(skip, bool)[np.asarray(only, bool)[
+                np.asarray(triangles, np.int64).reshape(-1, 3)].any(axis=1)]
+    p = v[tris]
+    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    if skip is not None:
+        fn[np.asarray(skip, bool)] = 0.0
+    length = np.linalg.norm(fn, axis=1)
+    unit = fn / np.maximum(length, 1e-300)[:, None]
+    keep = length > 0
+    cv, cf = tris[keep].ravel(), np.repeat(np.flatnonzero(keep), 3)
+    if only is not None:
+        corner = np.asarray(only, bool)[cv]
+        cv, cf = cv[corner], cf[corner]
+    def smallest_cos(d, vv, ff):
+        low = np.ones(n)
+        np.minimum.at(low, vv, np.einsum("ij,ij->i", d[vv], unit[ff]))
+        return low
+
+    if start is None:
+        d = np.stack([np.bincount(cv, fn[cf, k], n) for k in range(3)], axis=1)
+    else:
+        d = np.asarray(start, np.float64).copy()
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-300)[:, None]
+    best, direction = smallest_cos(d, cv, cf), d.copy()
+    goal = np.inf if enough is None else enough
+    active = np.broadcast_to(best < goal, (n,)).copy()
+    if not active.any():
+        return best, direction
+    # The best direction is the nearest point to the origin of the hull of the unit
+    # normals (when the origin is outside it): Frank-Wolfe toward it from their mean,
+    # on the vertices still short of ``enough`` only.
+    rows = np.flatnonzero(active)
+    local = np.full(n, -1)
+    local[rows] = np.arange(len(rows))
+    corners = active[cv]
+    a_v, a_f = local[cv[corners]], cf[corners]
+    m = len(rows)
+    count = np.maximum(np.bincount(a_v, minlength=m), 1)[:, None]
+    point = np.stack([np.bincount(a_v, unit[a_f, k], m) for k in range(3)], axis=1) / count
+    sub_best, sub_dir = best[rows], direction[rows]
+    sub_goal = np.broadcast_to(goal, (n,))[rows]
+    for _ in range(iterations):
+        dots = np.einsum("ij,ij->i", point[a_v], unit[a_f])
+        low = np.full(m, np.inf)
+        np.minimum.at(low, a_v, dots)
+        vertex = np.zeros((m, 3))
+        worst = dots <= low[a_v]
+        vertex[a_v[worst]] = unit[a_f[worst]]
+        step = point - vertex
+        size = np.einsum("ij,ij->i", step, step)
+        gamma = np.clip(np.einsum("ij,ij->i", point, step) / np.maximum(size, 1e-300), 0.0, 1.0)
+        point -= gamma[:, None] * step
+        d = point / np.maximum(np.linalg.norm(point, axis=1), 1e-300)[:, None]
+        now = np.ones(m)
+        np.minimum.at(now, a_v, np.einsum("ij,ij->i", d[a_v], unit[a_f]))
+        better = now > sub_best
+        sub_best[better], sub_dir[better] = now[better], d[better]
+        if (sub_best >= sub_goal).all():
+            break
+    best[rows], direction[rows] = sub_best, sub_dir
+    return best, direction
+
+
 def seed_surface(vertices: np.ndarray, triangles: np.ndarray,
                  topo: Topology | None = None, normals: np.ndarray | None = None) -> SeedSurface:
     """The face for the rays; ``normals`` (N, 3) where the skin's own normals are known (an
@@ -458,7 +544,8 @@ class Fix:
                      f"{self.shortened_by:.0%} on average")
         if self.unfixable:
             text += (f"; {self.unfixable} cannot be fixed by moving inner points (their face "
-                     "triangle is degenerate or folds over its own pillars)")
+                     "triangle is degenerate, or the face folds over itself there: smooth the "
+                     "face and build again)")
         return text
 
 
@@ -562,6 +649,9 @@ def relax_on_wall(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, t
     return best
 
 
+FRONT = 0.1  # cosine: how far in front of its face triangles a turned pillar aims
+
+
 def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, topo: Topology,
                  length: np.ndarray | None = None, rings: int = 40,
                  iterations: int = 10, patience: int = 8) -> np.ndarray:
@@ -581,6 +671,11 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     fn = _face_normals(outer, triangles)
     corner_vertex = triangles.ravel()
     corner_face = np.repeat(np.arange(len(triangles)), 3)
+    # A fan close to folding leaves a narrow cone of directions in front of all its
+    # triangles: aim at half of what it has.
+    fan = fan_fronts(outer, triangles)[0]
+    aim = np.clip(0.5 * fan, 1e-3, FRONT)
+    corner_aim = aim[corner_vertex]
     q = inner.copy()
     region = np.zeros(n, bool)
     best, stalled = None, 0
@@ -604,12 +699,12 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
             d[region] = 0.5 * d[region] + 0.5 * mean[region]
             for _push in range(3):  # in front of every face triangle around the vertex
                 dots = np.einsum("ij,ij->i", d[corner_vertex], fn[corner_face])
-                low = dots < 0.1
+                low = dots < corner_aim
                 if not low.any():
                     break
                 push = np.stack([np.bincount(corner_vertex[low],
-                                             fn[corner_face[low], k] * (0.1 - dots[low]), n)
-                                 for k in range(3)], 1)
+                                             fn[corner_face[low], k] * (corner_aim - dots)[low],
+                                             n) for k in range(3)], 1)
                 d[region] += push[region]
             d[region] /= np.maximum(np.linalg.norm(d[region], axis=1, keepdims=True), 1e-300)
             q[region] = outer[region] - length[region, None] * d[region]
@@ -683,6 +778,21 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
     result = minimize(energy, inner[idx].ravel(), jac=True, method="L-BFGS-B",
                       options={"maxiter": iterations})
     return unpack(result.x)
+
+
+def _front_margin(outer: np.ndarray, pillars: np.ndarray, triangles: np.ndarray,
+                  rows: np.ndarray) -> np.ndarray:
+    """For the vertices ``rows`` with unit ``pillars`` (skin to bone reversed: pointing
+    out), the smallest cosine to the normals of their face triangles."""
+    fn = _face_normals(outer, triangles)
+    where = np.full(len(outer), -1)
+    where[rows] = np.arange(len(rows))
+    cv, cf = triangles.ravel(), np.repeat(np.arange(len(triangles)), 3)
+    take = where[cv] >= 0
+    out = np.full(len(rows), np.inf)
+    np.minimum.at(out, where[cv[take]],
+                  np.einsum("ij,ij->i", pillars[where[cv[take]]], fn[cf[take]]))
+    return out
 
 
 def _pillars_between(outer, q, goal, t):
@@ -773,7 +883,10 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
        length by ``change`` at most (keep 'THICKNESS'), or whatever it changes (keep
        'BONE': the inner surface lies on the exo-surface, the thickness follows).
     4. The last resort, only if prisms are still inverted: shorten their pillars, 10%
-       at a time, down to ``shortest`` of their length; reported, with by how much.
+       at a time, down to ``shortest`` of their length, each turned in front of all its
+       face triangles if it was not; reported, with by how much. Where the face folds
+       over itself (no direction is in front of a vertex's triangles) nothing can; those
+       prisms are reported as such.
 
     ``wall`` is the exo-surface; ``on_wall`` the inner points that lie on it (all when
     None). Only the inner points of inverted prisms and of rings around them move.
@@ -831,10 +944,14 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
             moving = np.zeros(n, bool)
             moving[rows[take]] = True
             q = move_toward(outer, q, goal, tris, moving)
-    # The last resort.
+    # The last resort: shorter pillars, each aimed in front of all its face triangles
+    # (a short pillar so aimed makes its prisms proper).
     bad = _improper(outer, q, triangles) & fixable
     shortened = np.zeros(n, bool)
     steps = int(np.ceil(np.log(max(shortest, 1e-3)) / np.log(0.9)))
+    if bad.any():
+        fan, frontal = fan_fronts(outer, tris)
+        aim = np.clip(0.5 * fan, 1e-3, FRONT)
     for _ in range(steps):
         if not bad.any():
             break
@@ -843,10 +960,16 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         shortened |= shrink
         now = _pillar_lengths(outer[shrink], q[shrink])
         target = np.maximum(now * 0.9, shortest * length[shrink])
-        q[shrink] = outer[shrink] - (outer[shrink] - q[shrink]) * (target / now)[:, None]
+        pillar = (outer[shrink] - q[shrink]) / np.maximum(now, 1e-300)[:, None]
+        behind = _front_margin(outer, pillar, tris, np.flatnonzero(shrink)) < aim[shrink]
+        pillar[behind] = frontal[shrink][behind]
+        q[shrink] = outer[shrink] - pillar * target[:, None]
         bad = _improper(outer, q, triangles) & fixable
     after_length = _pillar_lengths(outer, q)
     turned = np.linalg.norm(q - inner, axis=1) > 1e-9
+    if bad.any():  # a fold of the face itself: no direction in front of a vertex's fan
+        folded = fan_fronts(outer, triangles)[0] <= 0
+        unfixable |= bad & folded[triangles].any(axis=1)
     fix = Fix(q, int(before.sum()), int(stored_inverted(outer, q, triangles).sum()), mean,
               float(after_length.mean()), unfixable=int(unfixable.sum()),
               turned=int((turned & ~shortened).sum()), shortened=int(shortened.sum()))

@@ -78,7 +78,8 @@ class FACETISSUE_PT_animate(SidebarPanel, bpy.types.Panel):
             col = layout.column(align=True)
             for k, part in enumerate(s.animate_report.split("; ")):
                 col.label(text=part, icon='INFO' if k == 0 else 'BLANK1')
-        next_step(layout, "Animate", missing)
+        if missing:  # the last step: nothing comes next
+            next_step(layout, "Animate", missing)
 
 
 classes = (FACETISSUE_UL_muscles, FACETISSUE_PT_animate)

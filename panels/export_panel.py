@@ -2,7 +2,7 @@
 
 import bpy
 
-from .sidebar import SidebarPanel
+from .sidebar import SidebarPanel, next_step
 
 
 class FACETISSUE_PT_export(SidebarPanel, bpy.types.Panel):
@@ -19,6 +19,7 @@ class FACETISSUE_PT_export(SidebarPanel, bpy.types.Panel):
         col.label(text=".vtu .msh .inp .feb .json .csv: the extension picks")
         if s.export_report:
             layout.label(text=s.export_report, icon='INFO')
+        next_step(layout, "6 Animate", [] if s.tissue else ["build the tissue"])
 
 
 classes = (FACETISSUE_PT_export,)

@@ -180,6 +180,8 @@ def step():
         return tissue_step()
     if phase == "undo-steps":
         return undo_steps()
+    if phase == "face":
+        return face_step()
     if phase == "picker":
         return picker_step()
     return None
@@ -386,7 +388,7 @@ def undo_steps():
     s = bpy.context.scene.facetissue
     k, phase = divmod(state["ticks"] - 1, 3)
     if k >= len(UNDO_STEPS):
-        state["phase"], state["ticks"] = "picker", 0
+        state["phase"], state["ticks"] = "face", 0
         return 0.2
     what, prepare, run, look = UNDO_STEPS[k]
     with bpy.context.temp_override(window=win, area=area, region=region):
@@ -409,6 +411,113 @@ def undo_steps():
             check(state["after"] != state["before"] and now == state["before"],
                   f"one undo takes {what} back")
     return 0.5
+
+
+MEDIAPIPE = os.path.abspath(os.path.join("..", "shared", "data", "face-mediapipe-canonical",
+                                         "canonical_face_model.obj"))
+
+
+def face_step():
+    """Issues 11 and 14 as an artist meets them: MediaPipe's face imported, placed and
+    adapted onto the CT skin (one undo takes the adaptation back), its tissue and the
+    thickness report, the muscle template, a smile baked, the live preview following an
+    activation, and a modal bake cancelled by Esc with nothing changed."""
+    import numpy as np
+
+    win, area, region = view3d()
+    s = bpy.context.scene.facetissue
+    tick_ = state["ticks"]
+    ctx = {"window": win, "area": area, "region": region}
+    if tick_ == 1:
+        if not os.path.exists(MEDIAPIPE):
+            print(f"GUI-NOTE no {MEDIAPIPE}: the face and animation checks are skipped")
+            state["phase"], state["ticks"] = "picker", 0
+            return 0.2
+        for obj in bpy.context.view_layer.objects:
+            obj.hide_set(False)
+        with bpy.context.temp_override(**ctx):
+            check(bpy.ops.facetissue.import_scan(filepath=MEDIAPIPE, role='FACE') == {'FINISHED'},
+                  "Import Scan reads MediaPipe's face as the face")
+        check(s.face.data.uv_layers.keys() == ["UVMap"], "the face keeps its UV map")
+        pipeline = sys.modules["bl_ext.user_default.facetissue.operators.pipeline"]
+        pipeline.centre_on(s.face, s.ct_skin)
+        s.landmarks.clear()
+        with bpy.context.temp_override(**ctx):
+            check(bpy.ops.facetissue.refine_icp() == {'FINISHED'}, "the face is placed by ICP")
+            state["placed"] = np.array(s.face.matrix_world)
+            bpy.ops.ed.undo_push(message="before Adapt Face")
+            check(bpy.ops.facetissue.adapt_face('EXEC_DEFAULT', True, target='CT_SKIN')
+                  == {'FINISHED'}, "Adapt Face runs")
+        keys = s.face.data.shape_keys
+        check(keys is not None and "FT Generic" in keys.key_blocks,
+              "the shape before adaptation is the key FT Generic")
+        return 0.5
+    if tick_ == 2:
+        with bpy.context.temp_override(**ctx):
+            bpy.ops.ed.undo()
+        s = bpy.context.scene.facetissue
+        check(s.face.data.shape_keys is None, "one undo takes the adaptation back")
+        with bpy.context.temp_override(**ctx):
+            bpy.ops.facetissue.adapt_face(target='CT_SKIN')
+            check(bpy.ops.facetissue.build_tissue() == {'FINISHED'}, "the tissue builds")
+            check(bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'},
+                  "the inverted prisms are fixed")
+            check(bpy.ops.facetissue.thickness_report() == {'FINISHED'}
+                  and len(s.thickness_rows) == 16, "the thickness report lists 16 landmarks")
+        print(f"GUI-NOTE {s.adapt_report}; {s.tissue_report}; {s.thickness_report}")
+        for obj in bpy.context.view_layer.objects:
+            obj.hide_set(obj not in (s.face, s.ct_bone))
+        with bpy.context.temp_override(**ctx):
+            bpy.ops.view3d.view_axis(type='FRONT')
+            bpy.ops.view3d.view_all()
+        scroll_sidebar(-40)
+        scroll_sidebar(10)
+        return 0.5
+    if tick_ == 3:
+        screenshot("gui_subject_face.png")
+        scroll_sidebar(14)
+        return 0.5
+    if tick_ == 4:
+        screenshot("gui_thickness_report.png")
+        with bpy.context.temp_override(**ctx):
+            check(bpy.ops.facetissue.add_muscle_template() == {'FINISHED'}
+                  and len(bpy.data.collections["FT Muscles"].objects) == 17,
+                  "the muscle template places 17 muscles")
+            check(bpy.ops.facetissue.bake_expression(preset='smile') == {'FINISHED'},
+                  "a smile bakes to a shape key")
+            check(bpy.ops.facetissue.live_preview() == {'FINISHED'} and s.live_preview,
+                  "the live preview starts")
+        bpy.data.objects["zygomaticus_major.L"].facetissue_muscle.activation = 0.8
+        keys = s.face.data.shape_keys.key_blocks
+        check("FT Live" in keys, "the live preview shows the activation on the face")
+        for obj in bpy.context.view_layer.objects:
+            obj.hide_set(obj is not s.face and obj.name not in
+                         bpy.data.collections["FT Muscles"].objects)
+        scroll_sidebar(40)
+        return 0.5
+    if tick_ == 5:
+        screenshot("gui_animate_panel.png")
+        with bpy.context.temp_override(**ctx):
+            bpy.ops.facetissue.live_preview()
+        zyg = bpy.data.objects["zygomaticus_major.R"]
+        for frame, value in ((1, 0.0), (30, 1.0)):
+            zyg.facetissue_muscle.activation = value
+            zyg.keyframe_insert("facetissue_muscle.activation", frame=frame)
+        state["before"] = snapshot() + (len(s.face.modifiers),)
+        with bpy.context.temp_override(**ctx):
+            result = bpy.ops.facetissue.simulate('INVOKE_DEFAULT')
+        check(result == {'RUNNING_MODAL'}, "Simulate runs modal")
+        return 1.0
+    if tick_ == 6:
+        check("FT Expressions" not in s.face.modifiers, "nothing is written while it runs")
+        win.event_simulate(type='ESC', value='PRESS')
+        win.event_simulate(type='ESC', value='RELEASE')
+        return 1.0
+    if tick_ == 7:
+        check(snapshot() + (len(s.face.modifiers),) == state["before"],
+              "Esc cancels the bake, nothing changed")
+        state["phase"], state["ticks"] = "picker", 0
+    return 0.2
 
 
 def picker_step():

@@ -200,7 +200,7 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     assert bpy.ops.facetissue.refine_icp(target='SCAN') == {'FINISHED'}
     assert bpy.ops.facetissue.adapt_face(target='SCAN') == {'FINISHED'}
     r = check_fit(s.face, scan, before, "MediaPipe onto the synthetic scan")
-    assert r["median"] < 0.05 * MM and r["p95"] < 0.65 * MM  # measured 0.026 / 0.56 mm
+    assert r["median"] < 0.05 * MM and r["p95"] < 0.65 * MM  # measured 0.026 / 0.58 mm
     # The colour: at each landmark vertex the image holds the scan's colour at the scan's
     # closest point (found here by an exact closest-point query).
     assert bpy.ops.facetissue.transfer_reflectance(resolution=1024) == {'FINISHED'}
@@ -240,6 +240,16 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     assert (index[:f] == 0).all() and (index[f:] == len(me.materials)).all()
     _v, face_loops, _p = m.loop_triangle_arrays(me)
     np.testing.assert_allclose(m.uv_array(tme)[:3 * f], m.uv_array(me)[face_loops.ravel()])
+    # The adapted face has no fold (a fan no pillar can be in front of), and the tissue on
+    # it is fixed: the mouth's corners crowd there, pillars 4 and 14 mm long side by side.
+    fw, tris = m.world_vertices(s.face).astype(np.float64), m.mesh_triangles(me)
+    assert core("tissue").fan_fronts(fw, tris)[0].min() > 0.02  # measured 0.033
+    assert bpy.ops.facetissue.build_tissue(max_thickness=0.03) == {'FINISHED'}
+    assert bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'}
+    print(f"the tissue on the scan's face: {s.tissue_report}")
+    assert s.tissue_report.startswith(tuple(f"{k} -> 0 inverted" for k in range(100, 200)))
+    assert bpy.ops.facetissue.check_prisms() == {'FINISHED'}
+    assert s.tissue_report.startswith("0 of 898 prisms inverted")
 
 
 @needs_siemens

@@ -108,7 +108,6 @@ def read_skull():
     return read_mesh(SKULL_OBJ, 0.015)  # 1/15 of real size, in millimetres
 
 
-@pytest.mark.skipif(not SKULL_OBJ.exists(), reason=f"the real skull mesh is not at {SKULL_OBJ}")
 def test_holes_are_filled_from_their_rims_painted_or_not(skull, phantom):
     """Rim cells see the hole's wall, below the outer surface: every fill recomputes them,
     so a fresh (unpainted) biharmonic fill no longer follows them into the hole."""
@@ -137,6 +136,7 @@ def test_holes_are_filled_from_their_rims_painted_or_not(skull, phantom):
     assert bi[0] < 0.0003 and old[0] > 0.005  # measured 0.17 and 11.4 mm
 
 
+@pytest.mark.skipif(not SKULL_OBJ.exists(), reason=f"the real skull mesh is not at {SKULL_OBJ}")
 def test_real_skull_closes_over_orbits_and_nose():
     v, f = read_skull()
     hm = core.heightmap

@@ -246,6 +246,42 @@ def test_local_fix_keeps_the_thickness_where_scaling_thins_it():
         t.fix_locally(verts, model.inner, tris, wall, keep='SKIN')
 
 
+def folded_face():
+    """A flat patch (1 mm grid) whose middle vertex slid 1.5 mm in its plane, past its
+    neighbours: the triangles on that side flip, the fan folds flat over itself."""
+    verts, tris = flat_face(n=7, half=0.003)
+    k = 3 * 7 + 3  # the middle vertex
+    verts[k] += [0.0015, 0.0, 0.0]
+    return verts, tris, k
+
+
+def test_fan_fronts_find_the_fold():
+    t = core.tissue
+    verts, tris = flat_face()
+    margin, direction = t.fan_fronts(verts, tris)
+    np.testing.assert_allclose(margin, 1.0)
+    np.testing.assert_allclose(direction, np.tile([0.0, 0.0, 1.0], (len(verts), 1)), atol=1e-12)
+    # A ridge of slope 0.3 either side: the crest's fans are in front of a vertical
+    # pillar by cos(atan(0.3)), and the search finds it from the area-weighted normal.
+    verts, tris = ridge_face(slope=0.3)
+    margin, _d = t.fan_fronts(verts, tris)
+    assert margin.min() == pytest.approx(np.cos(np.arctan(0.3)), abs=1e-3)
+    verts, tris, k = folded_face()
+    margin, _d = t.fan_fronts(verts, tris)
+    assert margin[k] <= 1e-9 and margin.max() == pytest.approx(1.0)
+
+
+@pytest.mark.bpy
+def test_a_fold_of_the_face_is_reported_not_hidden():
+    t = core.tissue
+    verts, tris, k = folded_face()
+    inner = verts - [0.0, 0.0, 0.005]
+    wall = plane_wall(z=verts[:, 2].min() - 0.005)
+    fix = t.fix_locally(verts, inner, tris, wall_of(*wall))
+    assert fix.after > 0 and fix.unfixable > 0
+    assert "the face folds over itself there" in fix.summary
+
+
 def gaussian_ridge(kind):
     """The issue's steep ridge: a Gaussian 15 mm high, sigma 2.5 mm, on a 1 mm grid."""
     x, y, tris = grid(81, 81, -0.04, 0.04, -0.04, 0.04)
