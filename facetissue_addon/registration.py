@@ -121,6 +121,9 @@ class Refinement:
     kept_fraction: float
 
 
+DIVERGED = 1.5  # ICP's RMS this many times its start's: it slid away
+
+
 def refine_icp(points: np.ndarray, matrix: np.ndarray, nearest: Nearest, mode: str = "RIGID",
                iterations: int = 50, trim: float = 0.2, tolerance: float = 1e-7) -> Refinement:
     """Point-to-plane ICP of local ``points`` (moved by ``matrix``) onto a surface.
@@ -148,6 +151,7 @@ def refine_icp(points: np.ndarray, matrix: np.ndarray, nearest: Nearest, mode: s
 
     p, q, n, dist, keep = matches(m)
     rms_before = float(np.sqrt(np.mean(dist[keep] ** 2)))
+    best = (rms_before, m.copy(), float(keep.mean()))
     done = 0
     while done < iterations:
         done += 1
@@ -178,10 +182,18 @@ def refine_icp(points: np.ndarray, matrix: np.ndarray, nearest: Nearest, mode: s
         step[:3, 3] = c + t - step[:3, :3] @ c
         m = _project(step @ m, mode, scale_bounds)
         p, q, n, dist, keep = matches(m)
+        rms = float(np.sqrt(np.mean(dist[keep] ** 2)))
+        if rms < best[0]:
+            best = (rms, m.copy(), float(keep.mean()))
         if np.abs(x).max() < tolerance:
             break
-    rms_after = float(np.sqrt(np.mean(dist[keep] ** 2)))
-    return Refinement(m, rms_before, rms_after, done, float(keep.mean()))
+    rms_after, kept = float(np.sqrt(np.mean(dist[keep] ** 2))), float(keep.mean())
+    # The kept matches change as ICP moves, so their RMS may end a little above where it
+    # began; far above, ICP slid away (a human face on a head that is not one): then the
+    # best placement it saw.
+    if rms_after > DIVERGED * rms_before:
+        rms_after, m, kept = best
+    return Refinement(m, rms_before, rms_after, done, kept)
 
 
 def trimmed_matches(points: np.ndarray, nearest: Nearest, trim: float = 0.2):

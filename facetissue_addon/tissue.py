@@ -944,14 +944,13 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
             moving = np.zeros(n, bool)
             moving[rows[take]] = True
             q = move_toward(outer, q, goal, tris, moving)
-    # The last resort: shorter pillars, each aimed in front of all its face triangles
-    # (a short pillar so aimed makes its prisms proper).
+    # The last resort: shorter pillars, each turned in front of all its face triangles
+    # if it was behind one (a short pillar in front of them makes its prisms proper).
     bad = _improper(outer, q, triangles) & fixable
     shortened = np.zeros(n, bool)
     steps = int(np.ceil(np.log(max(shortest, 1e-3)) / np.log(0.9)))
     if bad.any():
-        fan, frontal = fan_fronts(outer, tris)
-        aim = np.clip(0.5 * fan, 1e-3, FRONT)
+        frontal = fan_fronts(outer, tris)[1]
     for _ in range(steps):
         if not bad.any():
             break
@@ -961,7 +960,8 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         now = _pillar_lengths(outer[shrink], q[shrink])
         target = np.maximum(now * 0.9, shortest * length[shrink])
         pillar = (outer[shrink] - q[shrink]) / np.maximum(now, 1e-300)[:, None]
-        behind = _front_margin(outer, pillar, tris, np.flatnonzero(shrink)) < aim[shrink]
+        # Only pillars behind a face triangle: turning the others spoils their neighbours.
+        behind = _front_margin(outer, pillar, tris, np.flatnonzero(shrink)) < 0
         pillar[behind] = frontal[shrink][behind]
         q[shrink] = outer[shrink] - pillar * target[:, None]
         bad = _improper(outer, q, triangles) & fixable

@@ -446,11 +446,6 @@ class FACETISSUE_OT_simulate(JobOperator, bpy.types.Operator):
         self.frame_start, self.frame_end = scene.frame_start, scene.frame_end
         return self.execute(context)
 
-    def execute(self, context):
-        if self.use_modal and self.can_run_modal(context):
-            return self.start_modal(context)
-        return self.run_now(context)
-
 
 def _frames_of(bake):
     frames = []

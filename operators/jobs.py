@@ -52,7 +52,8 @@ class JobOperator:
 
     Subclasses define ``make_step(context)`` (returns the generator; raise
     FaceTissueError for bad input) and ``finish(context, result)`` (writes
-    Blender data, returns the report text).
+    Blender data, returns the report text), and a hidden ``use_modal`` property:
+    invoked from the UI the job runs modal, from a script or ``blender -b`` to the end.
     """
 
     job_title = "Face Tissue"
@@ -164,3 +165,12 @@ class JobOperator:
     @staticmethod
     def can_run_modal(context) -> bool:
         return not bpy.app.background and context.window is not None
+
+    def invoke(self, context, _event):
+        self.use_modal = True
+        return self.execute(context)
+
+    def execute(self, context):
+        if self.use_modal and self.can_run_modal(context):
+            return self.start_modal(context)
+        return self.run_now(context)

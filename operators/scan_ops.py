@@ -423,15 +423,6 @@ class FACETISSUE_OT_adapt_face(JobOperator, bpy.types.Operator):
             self.report({'WARNING'}, s.adapt_report)
         return s.adapt_report
 
-    def invoke(self, context, _event):
-        self.use_modal = True
-        return self.execute(context)
-
-    def execute(self, context):
-        if self.use_modal and self.can_run_modal(context):
-            return self.start_modal(context)
-        return self.run_now(context)
-
 
 class FACETISSUE_OT_restore_generic_face(bpy.types.Operator):
     """Put the face back to its shape before adaptation (the FT Generic shape key)"""
@@ -607,15 +598,6 @@ class FACETISSUE_OT_transfer_reflectance(JobOperator, bpy.types.Operator):
         text = f"{scan_name}'s colour on {face_name}'s UV map '{uv_name}': {res}x{res} image"
         context.scene.facetissue.reflectance_report = text
         return text
-
-    def invoke(self, context, _event):
-        self.use_modal = True
-        return self.execute(context)
-
-    def execute(self, context):
-        if self.use_modal and self.can_run_modal(context):
-            return self.start_modal(context)
-        return self.run_now(context)
 
 
 def use_material(me, mat) -> None:

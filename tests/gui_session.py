@@ -470,15 +470,21 @@ def face_step():
         with bpy.context.temp_override(**ctx):
             bpy.ops.view3d.view_axis(type='FRONT')
             bpy.ops.view3d.view_all()
+        return 0.5
+    # Ticks between a scroll and its screenshot (the screen still shows one scroll late).
+    if tick_ in (4, 5, 7, 8, 10, 11):
+        scroll_sidebar(0)
+        return 0.5
+    if tick_ == 3:
         scroll_sidebar(-40)
         scroll_sidebar(10)
         return 0.5
-    if tick_ == 3:
-        screenshot("gui_subject_face.png")
+    if tick_ == 6:
+        screenshot("gui_face_adapted.png")  # the X screen is a scroll behind: panels 1-3
         scroll_sidebar(14)
         return 0.5
-    if tick_ == 4:
-        screenshot("gui_thickness_report.png")
+    if tick_ == 9:
+        screenshot("gui_subject_face.png")
         with bpy.context.temp_override(**ctx):
             check(bpy.ops.facetissue.add_muscle_template() == {'FINISHED'}
                   and len(bpy.data.collections["FT Muscles"].objects) == 17,
@@ -495,7 +501,9 @@ def face_step():
                          bpy.data.collections["FT Muscles"].objects)
         scroll_sidebar(40)
         return 0.5
-    if tick_ == 5:
+    if tick_ == 10:
+        return 0.5
+    if tick_ == 12:
         screenshot("gui_animate_panel.png")
         with bpy.context.temp_override(**ctx):
             bpy.ops.facetissue.live_preview()
@@ -508,12 +516,12 @@ def face_step():
             result = bpy.ops.facetissue.simulate('INVOKE_DEFAULT')
         check(result == {'RUNNING_MODAL'}, "Simulate runs modal")
         return 1.0
-    if tick_ == 6:
+    if tick_ == 13:
         check("FT Expressions" not in s.face.modifiers, "nothing is written while it runs")
         win.event_simulate(type='ESC', value='PRESS')
         win.event_simulate(type='ESC', value='RELEASE')
         return 1.0
-    if tick_ == 7:
+    if tick_ == 14:
         check(snapshot() + (len(s.face.modifiers),) == state["before"],
               "Esc cancels the bake, nothing changed")
         state["phase"], state["ticks"] = "picker", 0

@@ -2,6 +2,7 @@
 adapted onto the CT skin or a scan, the scan's colour on the face, thickness at the
 landmarks against the CT and the table, and bad input."""
 
+import re
 import sys
 
 import numpy as np
@@ -200,7 +201,7 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     assert bpy.ops.facetissue.refine_icp(target='SCAN') == {'FINISHED'}
     assert bpy.ops.facetissue.adapt_face(target='SCAN') == {'FINISHED'}
     r = check_fit(s.face, scan, before, "MediaPipe onto the synthetic scan")
-    assert r["median"] < 0.05 * MM and r["p95"] < 0.65 * MM  # measured 0.026 / 0.58 mm
+    assert r["median"] < 0.05 * MM and r["p95"] < 0.6 * MM  # measured 0.026 / 0.53 mm
     # The colour: at each landmark vertex the image holds the scan's colour at the scan's
     # closest point (found here by an exact closest-point query).
     assert bpy.ops.facetissue.transfer_reflectance(resolution=1024) == {'FINISHED'}
@@ -248,6 +249,8 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     assert bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'}
     print(f"the tissue on the scan's face: {s.tissue_report}")
     assert s.tissue_report.startswith(tuple(f"{k} -> 0 inverted" for k in range(100, 200)))
+    shortened = re.search(r"(\d+) pillars shortened", s.tissue_report)
+    assert shortened is None or int(shortened[1]) <= 15  # measured 11 (of 468)
     assert bpy.ops.facetissue.check_prisms() == {'FINISHED'}
     assert s.tissue_report.startswith("0 of 898 prisms inverted")
 

@@ -1,6 +1,7 @@
 """The headless pipeline: one scan, a folder of scans, landmarks, exit codes."""
 
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -42,7 +43,14 @@ def test_one_scan_by_icp_from_a_centred_start(bpy_scene, phantom_dicom, face_obj
     r = pipeline().run_pipeline(str(phantom_dicom), str(path), str(out), str(vtu),
                                 target_faces=20000)
     assert out.exists() and vtu.exists() and r["seconds"] > 0
-    assert "prisms" in r["tissue"] and "inverted" in r["fix"]
+    print(f"pipeline tissue: {r['tissue']}; {r['fix']}")
+    # measured: 145 -> 0 inverted, mean 14.27 -> 14.15 mm, 77 pillars shortened
+    fixed = re.match(r"(\d+) -> 0 inverted prisms, mean thickness ([\d.]+) -> ([\d.]+) mm",
+                     r["fix"])
+    assert "prisms" in r["tissue"] and fixed and int(fixed[1]) > 100
+    assert abs(float(fixed[3]) / float(fixed[2]) - 1) < 0.015
+    shortened = re.search(r"(\d+) pillars shortened", r["fix"])
+    assert shortened is None or int(shortened[1]) <= 90
     bpy.ops.wm.open_mainfile(filepath=str(out))
     s = bpy.context.scene.facetissue
     for name in ("ct_bone", "ct_skin", "exo_surface", "face", "tissue", "height_map",

@@ -124,3 +124,22 @@ def test_icp_from_5_degrees_and_5_mm_off(registered, mode):
           f"rounds; surface rms {result.rms_before * 1000:.2f} -> {result.rms_after * 1000:.3f} mm")
     assert rms < 0.005e-3
     assert result.rms_after < result.rms_before
+
+
+def test_icp_that_slides_away_gives_the_best_placement_it_saw(face_points):
+    """A surface that gives way as ICP chases it (each query finds it farther off, as a
+    face sliding off a head that is not a face's): the start is the best ICP sees, and
+    the start is what it returns."""
+    reg = core.registration
+    normal = np.array([0.0, 0.0, 1.0])
+    calls = []
+
+    def receding(p):
+        calls.append(1)
+        return p + 0.001 * len(calls) ** 2 * normal, np.broadcast_to(normal, p.shape).copy()
+
+    start = np.eye(4)
+    result = reg.refine_icp(face_points, start, receding, mode="RIGID", iterations=20)
+    assert len(calls) > 2  # it did try
+    assert result.rms_after == result.rms_before
+    np.testing.assert_array_equal(result.matrix, start)
