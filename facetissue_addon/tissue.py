@@ -883,8 +883,8 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
        length by ``change`` at most (keep 'THICKNESS'), or whatever it changes (keep
        'BONE': the inner surface lies on the exo-surface, the thickness follows).
     4. The last resort, only if prisms are still inverted: shorten their pillars, 10%
-       at a time, down to ``shortest`` of their length, each turned in front of all its
-       face triangles if it was not; reported, with by how much. Where the face folds
+       at a time, down to ``shortest`` of their length, one behind a face triangle of
+       its vertex turned in front of them all; reported, with by how much. Where the face folds
        over itself (no direction is in front of a vertex's triangles) nothing can; those
        prisms are reported as such.
 
