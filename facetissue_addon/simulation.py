@@ -94,6 +94,7 @@ class Solve:
     # per Newton step: (residual N, step length t, CG iterations, skull contacts, CG's
     # status, trust-region reach m)
     history: list = field(default_factory=list)
+    preconditioner: object = None  # the last factorisation made on the way, if any
 
 
 @dataclass
@@ -505,9 +506,11 @@ class Simulation:
 
     def minimise(self, x: np.ndarray, a: np.ndarray, load=None, inertia=None,
                  max_iterations: int = 50, key=None, tolerance: float = FORCE_TOLERANCE,
-                 step_tolerance: float = STEP_TOLERANCE) -> Solve:
+                 step_tolerance: float = STEP_TOLERANCE, keep: bool = False) -> Solve:
         """Newton's method on the energy from ``x``; ``key`` names the cached factorisation
-        (the rest Hessian, with the inertia of a step ``h`` when stepping)."""
+        (the rest Hessian, with the inertia of a step ``h`` when stepping). ``keep``: a
+        factorisation made on the way replaces it (the live preview, whose next call
+        starts near where this one ended)."""
         x = x.copy()
         fixed = self.ms.fixed
         x[fixed] = self.x0[fixed]
@@ -520,8 +523,11 @@ class Simulation:
         lu = self._factor(key, self.x0, np.zeros_like(a), None, inertia_diag)
         solve = Solve(x, x[:self.n])
         scale = (scale, tolerance, step_tolerance)
-        return self._newton(solve, x, a, load, inertia, inertia_diag, lu, scale, made,
-                            max_iterations)
+        solve = self._newton(solve, x, a, load, inertia, inertia_diag, lu, scale, made,
+                             max_iterations)
+        if keep and solve.preconditioner is not None:
+            self._factors[key] = solve.preconditioner
+        return solve
 
     def _newton(self, solve, x, a, load, inertia, inertia_diag, lu, scale, made,
                 max_iterations):
@@ -546,7 +552,7 @@ class Simulation:
                 # far from the factorised Hessian (large strains, the skull, a prism near
                 # folding): factorise its positive part here, step with it, and keep it
                 # as the preconditioner
-                lu = self.factorise(x, a, contact, inertia_diag)
+                lu = solve.preconditioner = self.factorise(x, a, contact, inertia_diag)
                 if t == 0.0:
                     p = lu.solve(-gf)
                     t, step = self._line_search(x, p, gf, energy, a, load, inertia, reach)
@@ -815,7 +821,10 @@ class Preview:
 
     def update(self, activations=None) -> np.ndarray:
         """(N, 3) skin positions for these activations."""
-        self.last = steady_state(self.sim, activations, self.positions,
-                                 max_iterations=self.iterations)
+        a = activation_vector(self.sim.muscles.muscles, activations)
+        # its own factorisation, renewed where the face has gone far from it (a slider
+        # moves in small steps: the last one made is the nearest)
+        self.last = self.sim.minimise(self.positions, a, None, None, self.iterations,
+                                      key="preview", keep=True)
         self.positions = self.last.positions
         return self.last.skin

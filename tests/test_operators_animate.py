@@ -151,6 +151,15 @@ def test_live_preview_follows_the_activations(bpy_scene, skull_scene):
         lift.append(key_motion(face, "FT Live")[336, 2])  # the left inner brow
     print(f"live preview: the inner brow up {[round(x / MM, 2) for x in lift]} mm")
     assert 0 < lift[0] < lift[1] < lift[2]
+    # A slider dragged: a factorisation the preview had to make is kept for the next
+    # update, not made again at each one.
+    preview = __import__(f"{ft.__name__}.operators.animate_ops", fromlist=["x"]).cache.preview
+    made = preview.sim.factorisations
+    zygomaticus = bpy.data.objects["zygomaticus_major.L"].facetissue_muscle
+    for a in np.linspace(0.1, 1.0, 10):
+        zygomaticus.activation = float(a)
+    print(f"live preview: {preview.sim.factorisations - made} factorisations in 10 updates")
+    assert preview.sim.factorisations - made <= 3
     assert bpy.ops.facetissue.live_preview() == {'FINISHED'} and not s.live_preview
     assert "FT Live" not in face.data.shape_keys.key_blocks
 
