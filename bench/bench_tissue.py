@@ -23,21 +23,11 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
 sys.path.insert(0, str(ROOT / "bench"))
+sys.path.insert(0, str(ROOT / "tests"))
 from timing import best_of  # noqa: E402
+from tissue_cases import front_cap  # noqa: E402
 
 MM = 1e-3
-
-
-def front_cap(phantom_mod, ph, vertices):
-    """The skin ellipsoid's front (y < -40 mm) with about ``vertices`` vertices."""
-    segments = int(np.sqrt(vertices * 8.6))
-    v, f = phantom_mod.ellipsoid_mesh(ph.skin_centre, ph.skin_radii, segments, segments // 2)
-    v = v * MM
-    keep = f[(v[f][:, :, 1] < -0.04).all(axis=1)]
-    used = np.unique(keep)
-    remap = np.full(len(v), -1)
-    remap[used] = np.arange(len(used))
-    return v[used], remap[keep]
 
 
 def main():

@@ -23,6 +23,27 @@ def add_obj(bpy, ext, path, name, scale):
     return ob, scan_ops.world_vertices(ob)
 
 
+def face_offset(skull_vertices, face_vertices, exo_vertices, exo_triangles) -> np.ndarray:
+    """The report's hand registration as a move of the face (world, metres): its
+    mid-line on the skull's, its chin 8 mm below the skull's lowest point, and moved back
+    until the tenth percentile of its gap to the exo-surface along +Y is 3 mm."""
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+
+    sv, fv = skull_vertices, face_vertices
+    offset = np.array([sv[:, 0].mean() - fv[:, 0].mean(), 0.0, sv[:, 2].min() - 0.008
+                       - fv[:, 2].min()])
+    bvh = BVHTree.FromPolygons(np.asarray(exo_vertices).tolist(),
+                               np.asarray(exo_triangles).tolist())
+    gaps = []
+    for p in (fv + offset).tolist():
+        hit = bvh.ray_cast(Vector((p[0], -1.0, p[2])), Vector((0.0, 1.0, 0.0)))
+        if hit[0] is not None:
+            gaps.append(hit[0].y - p[1])
+    offset[1] = np.percentile(gaps, 10) - 0.003
+    return offset
+
+
 def mediapipe_on_skull(bpy, ext, skull_path, face_path, fill="BIHARMONIC",
                        max_thickness=0.03):
     """Build the exo-surface and the tissue; returns the prism counts of each fix.
@@ -31,9 +52,6 @@ def mediapipe_on_skull(bpy, ext, skull_path, face_path, fill="BIHARMONIC",
     tissue (the cheeks), so rays through the closed lips or past the nose's side
     are filled from their neighbours instead.
     """
-    from mathutils import Vector
-    from mathutils.bvhtree import BVHTree
-
     md = __import__(f"{ext.__name__}.operators.mesh_data", fromlist=["x"])
     s = bpy.context.scene.facetissue
     skull, sv = add_obj(bpy, ext, skull_path, "Skull", 0.015)  # about real size, in metres
@@ -42,16 +60,8 @@ def mediapipe_on_skull(bpy, ext, skull_path, face_path, fill="BIHARMONIC",
     bpy.ops.facetissue.suggest_bad_mask()
     bpy.ops.facetissue.build_exo_surface(fill=fill)
     face, fv = add_obj(bpy, ext, face_path, "Face", 0.01)
-    offset = np.array([sv[:, 0].mean() - fv[:, 0].mean(), 0.0, sv[:, 2].min() - 0.008
-                       - fv[:, 2].min()])
     exo = s.exo_surface.data
-    bvh = BVHTree.FromPolygons(md.mesh_vertices(exo).tolist(), md.mesh_triangles(exo).tolist())
-    gaps = []
-    for p in (fv + offset).tolist():
-        hit = bvh.ray_cast(Vector((p[0], -1.0, p[2])), Vector((0.0, 1.0, 0.0)))
-        if hit[0] is not None:
-            gaps.append(hit[0].y - p[1])
-    offset[1] = np.percentile(gaps, 10) - 0.003
+    offset = face_offset(sv, fv, md.mesh_vertices(exo), md.mesh_triangles(exo))
     face.location = (np.array(face.location) + offset).tolist()
     s.face = face
     bpy.context.view_layer.update()

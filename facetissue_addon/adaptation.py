@@ -180,9 +180,6 @@ def _unfolded(x0, x, new, tris, topo, thin, generic_fronts, rounds: int = 10):
     (halved, then not moved): ``x`` does none of these, so neither does the result.
     ``thin``: the generic face's slivers (their orientation is noise)."""
     edges = topo.edges
-    p = x0[tris]
-    generic_normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    generic_edges = np.maximum(np.linalg.norm(x0[edges[:, 0]] - x0[edges[:, 1]], axis=1), 1e-30)
     t = np.ones(len(x))
     # A fan keeps FAN_FRONT in front of it; one the generic face has nearly folded
     # already (a decimation's crumpled spot) is left as it is.
@@ -198,12 +195,8 @@ def _unfolded(x0, x, new, tris, topo, thin, generic_fronts, rounds: int = 10):
         candidate = x + t[:, None] * (new - x)
         # only what a changed step can have changed is looked at again
         tc, ec = np.flatnonzero(tri_check), np.flatnonzero(edge_check)
-        p = candidate[tris[tc]]
-        turned = np.einsum("ij,ij->i", generic_normals[tc],
-                           np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])) <= 0
-        tri_ok[tc] = ~(turned & ~thin[tc])
-        ratio = np.linalg.norm(candidate[edges[ec, 0]] - candidate[edges[ec, 1]], axis=1) \
-            / generic_edges[ec]
+        tri_ok[tc] = ~(flipped_triangles(x0, candidate, tris[tc]) & ~thin[tc])
+        ratio = edge_ratios(x0, candidate, edges[ec])
         edge_ok[ec] = (ratio >= EDGE_RANGE[0]) & (ratio <= EDGE_RANGE[1])
         near = np.zeros(len(x), bool)
         near[tris[~tri_ok].ravel()] = True

@@ -654,7 +654,8 @@ FRONT = 0.1  # cosine: how far in front of its face triangles a turned pillar ai
 
 def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, topo: Topology,
                  length: np.ndarray | None = None, rings: int = 40,
-                 iterations: int = 10, patience: int = 8) -> np.ndarray:
+                 iterations: int = 10, patience: int = 8,
+                 fan: np.ndarray | None = None) -> np.ndarray:
     """Inner points of pillars turned, each keeping its length, until no prism is improper.
 
     Where prisms are inverted the pillars cross: their directions are smoothed over
@@ -662,6 +663,7 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     nearly parallel (a prism whose three pillars are parallel is proper exactly when
     they point into the face triangle's front); each direction is kept in front of
     every face triangle around its vertex. What is left is untangled by ``untangle``.
+    ``fan``: ``fan_fronts(outer, triangles)[0]`` when the caller has it.
     """
     n = len(outer)
     rows, cols = topo.rows, topo.cols
@@ -673,7 +675,8 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     corner_face = np.repeat(np.arange(len(triangles)), 3)
     # A fan close to folding leaves a narrow cone of directions in front of all its
     # triangles: aim at half of what it has.
-    fan = fan_fronts(outer, triangles)[0]
+    if fan is None:
+        fan = fan_fronts(outer, triangles)[0]
     aim = np.clip(0.5 * fan, 1e-3, FRONT)
     corner_aim = aim[corner_vertex]
     q = inner.copy()
@@ -778,21 +781,6 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
     result = minimize(energy, inner[idx].ravel(), jac=True, method="L-BFGS-B",
                       options={"maxiter": iterations})
     return unpack(result.x)
-
-
-def _front_margin(outer: np.ndarray, pillars: np.ndarray, triangles: np.ndarray,
-                  rows: np.ndarray) -> np.ndarray:
-    """For the vertices ``rows`` with unit ``pillars`` (skin to bone reversed: pointing
-    out), the smallest cosine to the normals of their face triangles."""
-    fn = _face_normals(outer, triangles)
-    where = np.full(len(outer), -1)
-    where[rows] = np.arange(len(rows))
-    cv, cf = triangles.ravel(), np.repeat(np.arange(len(triangles)), 3)
-    take = where[cv] >= 0
-    out = np.full(len(rows), np.inf)
-    np.minimum.at(out, where[cv[take]],
-                  np.einsum("ij,ij->i", pillars[where[cv[take]]], fn[cf[take]]))
-    return out
 
 
 def _pillars_between(outer, q, goal, t):
@@ -906,6 +894,7 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
                    int(stored_inverted(outer, inner, triangles).sum()), mean, mean,
                    unfixable=int(unfixable.sum()))
     tris = triangles[fixable]
+    fan, frontal = fan_fronts(outer, tris)  # the face does not move: once for every step
     starts = [(inner, 40)]
     if wall is not None:
         on_wall = np.ones(n, bool) if on_wall is None else np.asarray(on_wall, bool)
@@ -915,7 +904,7 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
     # the wall, smoothing as far as it takes.
     best = None
     for slid, patience in starts:
-        q = turn_pillars(outer, slid, tris, topo, length, patience=patience)
+        q = turn_pillars(outer, slid, tris, topo, length, patience=patience, fan=fan)
         count = int(_improper(outer, q, tris).sum())
         if best is None or count < best[0]:
             best = (count, q, slid)
@@ -949,8 +938,6 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
     bad = _improper(outer, q, triangles) & fixable
     shortened = np.zeros(n, bool)
     steps = int(np.ceil(np.log(max(shortest, 1e-3)) / np.log(0.9)))
-    if bad.any():
-        frontal = fan_fronts(outer, tris)[1]
     for _ in range(steps):
         if not bad.any():
             break
@@ -959,11 +946,12 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         shortened |= shrink
         now = _pillar_lengths(outer[shrink], q[shrink])
         target = np.maximum(now * 0.9, shortest * length[shrink])
-        pillar = (outer[shrink] - q[shrink]) / np.maximum(now, 1e-300)[:, None]
+        pillar = np.zeros((n, 3))
+        pillar[shrink] = (outer[shrink] - q[shrink]) / np.maximum(now, 1e-300)[:, None]
         # Only pillars behind a face triangle: turning the others spoils their neighbours.
-        behind = _front_margin(outer, pillar, tris, np.flatnonzero(shrink)) < 0
-        pillar[behind] = frontal[shrink][behind]
-        q[shrink] = outer[shrink] - pillar * target[:, None]
+        behind = shrink & (fan_fronts(outer, tris, pillar, -np.inf, only=shrink)[0] < 0)
+        pillar[behind] = frontal[behind]
+        q[shrink] = outer[shrink] - pillar[shrink] * target[:, None]
         bad = _improper(outer, q, triangles) & fixable
     after_length = _pillar_lengths(outer, q)
     turned = np.linalg.norm(q - inner, axis=1) > 1e-9

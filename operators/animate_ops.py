@@ -30,6 +30,7 @@ from .mesh_data import (
     to_local,
     world_vertices,
 )
+from .tissue_ops import tissue_object
 
 MUSCLES = "FT Muscles"
 LIVE_KEY = "FT Live"
@@ -256,10 +257,7 @@ class FACETISSUE_OT_add_muscle(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        s = context.scene.facetissue
-        tissue = s.tissue
-        if tissue is None or tissue.type != 'MESH':
-            raise FaceTissueError("no tissue set: build it first (panel 4)")
+        tissue = tissue_object(context)
         head, tail = self.head_vertex, self.tail_vertex
         if head < 0 or tail < 0:
             picked = _selected_in_order(tissue)

@@ -15,10 +15,15 @@ sides of the slit no longer cross and nothing there is collapsed, then the LOCAL
 
 import dataclasses
 import pathlib
+import sys
 
 import numpy as np
 
-SHARED = pathlib.Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "demo"))
+import mediapipe_case  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "data"
 SKULL_OBJ = SHARED / "skull-yahoojapan" / "skull.obj"
 MEDIAPIPE_OBJ = SHARED / "face-mediapipe-canonical" / "canonical_face_model.obj"
 AVAILABLE = SKULL_OBJ.exists() and MEDIAPIPE_OBJ.exists()
@@ -52,22 +57,13 @@ def exo_surface(core, resolution=512):
 
 def build(core, lips="POSTERIOR", resolution=512) -> Case:
     from conftest import read_mesh
-    from mathutils import Vector
     from mathutils.bvhtree import BVHTree
 
     tis = core.tissue
     sv, ev, et = exo_surface(core, resolution)
     fv, ff = read_mesh(MEDIAPIPE_OBJ, 0.01)
-    offset = np.array([sv[:, 0].mean() - fv[:, 0].mean(), 0.0,
-                       sv[:, 2].min() - 0.008 - fv[:, 2].min()])
+    fv = fv + mediapipe_case.face_offset(sv, fv, ev, et)
     bvh = BVHTree.FromPolygons(ev.tolist(), et.tolist())
-    gaps = []
-    for p in (fv + offset).tolist():
-        hit = bvh.ray_cast(Vector((p[0], -1.0, p[2])), Vector((0.0, 1.0, 0.0)))
-        if hit[0] is not None:
-            gaps.append(hit[0].y - p[1])
-    offset[1] = np.percentile(gaps, 10) - 0.003
-    fv = fv + offset
     seed = tis.seed_surface(fv, ff)
     if lips == "POSTERIOR":
         mouth = 0.5 * (fv[13] + fv[14])
@@ -101,6 +97,18 @@ def build(core, lips="POSTERIOR", resolution=512) -> Case:
 
 # -- synthetic -------------------------------------------------------------------------------
 
+def front_cap(phantom_mod, ph, vertices):
+    """The phantom's skin ellipsoid's front (y < -40 mm) with about ``vertices`` vertices."""
+    segments = int(np.sqrt(vertices * 8.6))
+    v, f = phantom_mod.ellipsoid_mesh(ph.skin_centre, ph.skin_radii, segments, segments // 2)
+    v = v * 1e-3
+    keep = f[(v[f][:, :, 1] < -0.04).all(axis=1)]
+    used = np.unique(keep)
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[keep]
+
+
 def ellipsoid_case(core, vertices=10000, wall_segments=256):
     """The phantom's face (the front of its skin ellipsoid, about ``vertices`` vertices)
     over its skull ellipsoid: a smooth tissue 10-20 mm thick, no prism inverted.
@@ -114,14 +122,7 @@ def ellipsoid_case(core, vertices=10000, wall_segments=256):
     wv, wt = ph_mod.ellipsoid_mesh(ph.skull_centre, ph.skull_outer, wall_segments,
                                    wall_segments // 2 + 1)
     wv = wv * mm
-    segments = int(np.sqrt(vertices * 8.6))
-    v, f = ph_mod.ellipsoid_mesh(ph.skin_centre, ph.skin_radii, segments, segments // 2)
-    v = v * mm
-    keep = f[(v[f][:, :, 1] < -0.04).all(axis=1)]
-    used = np.unique(keep)
-    remap = np.full(len(v), -1)
-    remap[used] = np.arange(len(used))
-    fv, ff = v[used], remap[keep]
+    fv, ff = front_cap(ph_mod, ph, vertices)
     bvh = BVHTree.FromPolygons(wv.tolist(), wt.tolist())
     seed = tis.seed_surface(fv, ff)
     built = tis.build(seed, tis.cast_rays(seed, bvh))
