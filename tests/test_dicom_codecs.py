@@ -18,8 +18,9 @@ NEEDS_IMAGECODECS = pytest.mark.skipif(
     "the JPEG and JPEG-LS copies; it is not in this Python")
 # Measured on the phantom below (max, mean |HU error|): JPEG 2000 at 8:1 86/8.6, JPEG
 # Extended at quality 95 10/1.5, JPEG Baseline (8 bits, HU = 8 v - 1024) 64/7.6.
-LOSSY_BOUNDS = {"jpeg2000": (120, 10.0), "jpeg-extended": (16, 2.0),
-                "jpeg-baseline": (80, 9.0), "jpeg-ls-near-lossless": (NEAR, NEAR)}
+# measured: max / mean HU 86 / 8.6, 10 / 1.5, 64 / 7.6; near-lossless 2 / 1.2 (at NEAR)
+LOSSY_BOUNDS = {"jpeg2000": (100, 9.5), "jpeg-extended": (12, 1.7),
+                "jpeg-baseline": (72, 8.4), "jpeg-ls-near-lossless": (NEAR, NEAR)}
 
 
 def run(step):
@@ -99,7 +100,8 @@ def test_lossy_jpeg_surfaces_stay_put(raw_series, raw_import):
     for a, b in ((got.bone, raw_import.bone), (got.skin, raw_import.skin)):
         d = cKDTree(b.vertices).query(a.vertices)[0] * 1000
         print(f"{a.name}: median {np.median(d):.3f} mm, 99% {np.percentile(d, 99):.3f} mm")
-        assert np.median(d) < 0.05 and np.percentile(d, 99) < 0.3
+        # measured bone 0.008 / 0.075 mm, skin 0.006 / 0.054 mm
+        assert np.median(d) < 0.01 and np.percentile(d, 99) < 0.09
 
 
 # -- the pydicom project's own sample files ----------------------------------------------------

@@ -172,7 +172,7 @@ def test_four_times_over_memory_reads_coarser_within_it(phantom_dicom, phantom_v
         tracemalloc.stop()
     print(f"limit {limit / 2**20:.1f} MiB, peak {peak / 2**20:.1f} MiB, shape {vol.shape}")
     assert vol.shape == (205, 159, 128)  # 1 x 1.5 x 1.5 mm
-    assert peak < limit
+    assert peak < 0.85 * limit  # measured 9.3 of 12 MiB
     assert any("too big for memory: read at a coarser 1.5 x 1.5 x 1 mm grid" in n
                for n in vol.notes)
     fractions = [p.fraction for p in seen if p.message.startswith("reading CT slices")]

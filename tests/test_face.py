@@ -120,7 +120,8 @@ def test_mediapipe_face_adapted_onto_the_ct_skin(bpy_scene, siemens_face):
     r = check_fit(face, s.ct_skin, before, "MediaPipe onto the Siemens CT skin")
     # Pinned from this data (measured: 0.028 / 0.74 mm, every edge in range), so a
     # regression shows.
-    assert r["median"] < 0.05 * MM and r["p95"] < 0.85 * MM and r["edges_in_range"] == 1.0
+    # measured 0.028 / 0.737 mm
+    assert r["median"] < 0.035 * MM and r["p95"] < 0.8 * MM and r["edges_in_range"] == 1.0
     # The shape before adaptation is the FT Generic key, where the start placed it.
     key = face.data.shape_keys.key_blocks["FT Generic"]
     assert key.value == 0.0
@@ -170,7 +171,8 @@ def test_thickness_at_the_landmarks_is_the_cts_own(bpy_scene, siemens_face):
         err = abs(thickness[i] - ct)
         print(f"{site.label:12s} tissue {thickness[i] / MM:6.2f} mm, CT {ct / MM:6.2f} mm")
         worst = max(worst, err)
-    assert worst < 1.0 * MM
+    print(f"landmark thickness against the CT's own: {worst / MM:.3f} mm at most")
+    assert worst < 0.85 * MM  # measured 0.747 mm (mid-supraorbital, left); the goal 1 mm
 
 
 @needs_siemens
@@ -194,14 +196,14 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     local = m.mesh_vertices(scan.data).astype(np.float64)
     err = np.linalg.norm(m.world_vertices(scan) - (local @ truth[:3, :3].T + truth[:3, 3]),
                          axis=1)
-    print(f"scan registration: {np.median(err) / MM:.3f} mm median, {err.max() / MM:.3f} max "
+    print(f"scan registration: {np.median(err) / MM:.5f} mm median, {err.max() / MM:.5f} max "
           f"from the true placement; {s.scan_report}")
-    assert err.max() < 0.5 * MM
+    assert err.max() < 0.001 * MM  # measured 0.00005 mm
     before = face_state(s.face)
     assert bpy.ops.facetissue.refine_icp(target='SCAN') == {'FINISHED'}
     assert bpy.ops.facetissue.adapt_face(target='SCAN') == {'FINISHED'}
     r = check_fit(s.face, scan, before, "MediaPipe onto the synthetic scan")
-    assert r["median"] < 0.05 * MM and r["p95"] < 0.6 * MM  # measured 0.026 / 0.53 mm
+    assert r["median"] < 0.035 * MM and r["p95"] < 0.6 * MM  # measured 0.026 / 0.534 mm
     # The colour: at each landmark vertex the image holds the scan's colour at the scan's
     # closest point (found here by an exact closest-point query).
     assert bpy.ops.facetissue.transfer_reflectance(resolution=1024) == {'FINISHED'}
@@ -229,7 +231,8 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     delta = rf.delta_e(rf.bilinear(px, vertex_uv[ids]), np.array(truth))
     print(f"reflectance at the landmarks: Delta E 1976 max {delta.max():.2f}, "
           f"median {np.median(delta):.2f}")
-    assert delta.max() < 1.0  # below a just noticeable difference (2.3)
+    # measured 0.16 / 0.06; a just noticeable difference is 2.3
+    assert delta.max() < 0.25 and np.median(delta) < 0.1
     assert s.face.data.materials[0].name == "FT Reflectance"
     # The tissue's outer faces wear the face's UVs and material.
     assert bpy.ops.facetissue.build_tissue() == {'FINISHED'}
@@ -270,7 +273,7 @@ def test_a_ply_scan_in_the_cts_frame_stays_and_gives_its_vertex_colours(bpy_scen
     assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
     moved = np.linalg.norm(m.world_vertices(s.scan) - before, axis=1)
     print(f"a scan already in place: moved {moved.max() / MM:.4f} mm at most; {s.scan_report}")
-    assert "from where it was" in s.scan_report and moved.max() < 0.1 * MM
+    assert "from where it was" in s.scan_report and moved.max() < 0.001 * MM  # 0.0000 mm
     assert bpy.ops.facetissue.refine_icp(target='SCAN') == {'FINISHED'}
     assert bpy.ops.facetissue.adapt_face(target='SCAN') == {'FINISHED'}
     assert bpy.ops.facetissue.transfer_reflectance(resolution=256) == {'FINISHED'}
@@ -380,3 +383,47 @@ def test_scans_in_every_format_keep_their_colour_and_units(bpy_scene, tmp_path):
     assert "no unit gives a face or head size" in s.scan_report
     assert bpy.ops.facetissue.scan_units(units='INCHES') == {'FINISHED'}
     assert np.ptp(m.world_vertices(s.scan), axis=0).max() == pytest.approx(4 * 0.0254, rel=1e-5)
+
+
+@needs_siemens
+def test_expressions_on_the_siemens_tissue_are_plausible(bpy_scene, tmp_path):
+    """Issue 14's plausibility, as `make demo` shows it: the headless pipeline (MediaPipe's
+    face adapted onto the CT skin, T_max 30 mm, LOCAL fix), the template, five presets."""
+    bpy = bpy_scene
+    r = ops("pipeline").run_pipeline(str(SIEMENS_DICOM), str(MEDIAPIPE_OBJ),
+                                     str(tmp_path / "siemens.blend"), None, max_thickness=0.03)
+    print(f"Siemens tissue: {r['fix']}")
+    # measured: 161 -> 0 inverted, mean 14.28 -> 14.31 mm, nothing shortened
+    assert r["fix"].startswith("161 -> 0 inverted prisms, mean thickness 14.28 -> 14.3")
+    assert "shortened" not in r["fix"]
+    s = bpy.context.scene.facetissue
+    assert bpy.ops.facetissue.add_muscle_template() == {'FINISHED'}
+    face = s.face
+    m = np.array(face.matrix_world)[:3, :3]
+    moved = {}
+    for preset in ("smile", "browRaise", "frown", "lipPucker"):
+        assert bpy.ops.facetissue.bake_expression(preset=preset) == {'FINISHED'}
+        keys = face.data.shape_keys.key_blocks
+        co, base = (np.empty(len(face.data.vertices) * 3, np.float32) for _ in range(2))
+        keys[preset].data.foreach_get("co", co)
+        keys["Basis"].data.foreach_get("co", base)
+        moved[preset] = (co - base).reshape(-1, 3).astype(np.float64) @ m.T / MM
+    corners, brows = [61, 291], [105, 334]  # the patient's right, left (LPS: left is +x)
+    smile = moved["smile"][corners]
+    inward = np.array([1.0, -1.0]) * moved["lipPucker"][corners, 0]
+    print(f"Siemens: smile corners {np.round(np.linalg.norm(smile, axis=1), 2)} mm (up "
+          f"{np.round(smile[:, 2], 2)}), brows up {np.round(moved['browRaise'][brows, 2], 2)}"
+          f", frown corners {np.round(moved['frown'][corners, 2], 2)}, pucker in "
+          f"{np.round(inward, 2)} mm")
+    # The issue's ranges: smile 5-15 mm up and out or back, brow raise 3-10 mm up.
+    assert ((np.linalg.norm(smile, axis=1) >= 5) & (np.linalg.norm(smile, axis=1) <= 15)).all()
+    out = np.array([-1.0, 1.0]) * smile[:, 0]
+    assert (smile[:, 2] > 0).all() and ((out > 0) | (smile[:, 1] > 0)).all()
+    assert ((moved["browRaise"][brows, 2] >= 3) & (moved["browRaise"][brows, 2] <= 10)).all()
+    # What the README gives, as measured: smile 7.76 / 7.40 mm (7.43 / 6.87 up), brows up
+    # 3.30 / 3.62, frown corners 7.24 / 7.84 mm down, pucker 2.26 / 2.15 mm in
+    np.testing.assert_allclose(np.linalg.norm(smile, axis=1), [7.76, 7.40], atol=0.4)
+    np.testing.assert_allclose(smile[:, 2], [7.43, 6.87], atol=0.4)
+    np.testing.assert_allclose(moved["browRaise"][brows, 2], [3.30, 3.62], atol=0.3)
+    np.testing.assert_allclose(moved["frown"][corners, 2], [-7.24, -7.84], atol=0.5)
+    np.testing.assert_allclose(inward, [2.26, 2.15], atol=0.3)

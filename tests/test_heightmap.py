@@ -132,8 +132,9 @@ def test_holes_are_filled_from_their_rims_painted_or_not(skull, phantom):
           f"suggested {suggested[0] * 1000:.2f}, {suggested[1] * 1000:.2f}; without the rims "
           f"{old[0] * 1000:.2f}, {old[1] * 1000:.2f}")
     assert bi[0] <= badness[0] and bi[1] <= badness[1]  # no worse than the report's
-    assert suggested[0] <= 0.0005
-    assert bi[0] < 0.0003 and old[0] > 0.005  # measured 0.17 and 11.4 mm
+    assert suggested[0] < 0.0002  # measured 0.18 mm (the goal 0.5 mm)
+    # measured 0.17 / 2.27 mm, and 11.4 mm median without the rims
+    assert bi[0] < 0.0002 and bi[1] < 0.0025 and old[0] > 0.005
 
 
 @pytest.mark.skipif(not SKULL_OBJ.exists(), reason=f"the real skull mesh is not at {SKULL_OBJ}")

@@ -39,8 +39,8 @@ def test_auto_levels_on_a_cone_beam_like_scan_match_the_hu_surfaces(phantom_2mm)
     lv = got.levels
     assert lv.auto and not lv.calibrated and "air peak" in lv.reason
     # the true levels for 300 and -300 HU in the scan's own values
-    assert lv.bone == pytest.approx(300 * GAIN + OFFSET, abs=8)
-    assert lv.skin == pytest.approx(-300 * GAIN + OFFSET, abs=8)
+    assert lv.bone == pytest.approx(300 * GAIN + OFFSET, abs=3)  # measured 928 of 930
+    assert lv.skin == pytest.approx(-300 * GAIN + OFFSET, abs=3)  # 569 of 570
     for a, b, truth in ((got.bone, ref.bone, phantom.skull_distance),
                         (got.skin, ref.skin, phantom.skin_distance)):
         d = _distances_mm(a, b)
@@ -48,7 +48,8 @@ def test_auto_levels_on_a_cone_beam_like_scan_match_the_hu_surfaces(phantom_2mm)
              for p in (a.vertices.astype(np.float64), b.vertices.astype(np.float64))]
         print(f"{a.name}: {np.median(d):.3f} mm from the HU surface (median), 95% "
               f"{np.percentile(d, 95):.3f} mm; from the truth {t[0]:.3f} mm (HU: {t[1]:.3f})")
-        assert np.median(d) < 0.5 and np.percentile(d, 95) < 0.5
+        # measured bone 0.012 / 0.031 mm, skin 0.004 / 0.013 mm (the goal 0.5 mm median)
+        assert np.median(d) < 0.015 and np.percentile(d, 95) < 0.04
         assert abs(t[0] - t[1]) < 0.02
     assert any("AUTO levels from the histogram" in n for n in got.notes)
 

@@ -1,6 +1,7 @@
 """Step 4 in Blender: the tissue object's layout and attributes, checking and fixing
 prisms, thickness by hand, and what the artist sees."""
 
+import re
 import sys
 
 import numpy as np
@@ -267,4 +268,35 @@ def test_mediapipe_face_on_the_generic_skull(bpy_scene):
     assert 165 <= counts["inverted"] <= 185  # measured 174 (the report: 10-15 of 810)
     assert counts["LOCAL"] == 0 and counts["SCALE"] == 0
     assert counts["LOCAL_mean"] > 5 * counts["SCALE_mean"]
-    assert abs(counts["LOCAL_mean"] / counts["mean"] - 1) < 0.01  # the thickness stays
+    assert abs(counts["SCALE_mean"] / counts["mean"] - 0.091) < 0.005  # measured x0.091
+    assert abs(counts["LOCAL_mean"] / counts["mean"] - 1) < 0.005  # measured 13.61 -> 13.61
+
+
+def test_the_phantoms_tissue_is_fixed_without_thinning(bpy_scene, phantom_dicom):
+    """`make demo`'s step 4: the phantom's CT skin front (its own pose) over the exo-surface
+    from its CT bone (biharmonic fill), every vertex's ray, then LOCAL."""
+    bpy = bpy_scene
+    s = bpy.context.scene.facetissue
+    assert bpy.ops.facetissue.import_ct(filepath=str(phantom_dicom)) == {'FINISHED'}
+    for op in (bpy.ops.facetissue.height_map, bpy.ops.facetissue.suggest_bad_mask):
+        assert op() == {'FINISHED'}
+    assert bpy.ops.facetissue.build_exo_surface(fill='BIHARMONIC') == {'FINISHED'}
+    m = md()
+    sv = m.mesh_vertices(s.ct_skin.data).astype(np.float64)
+    sf = m.mesh_triangles(s.ct_skin.data)
+    front = sf[(sv[sf][:, :, 1] < np.percentile(sv[:, 1], 15)).all(axis=1)]
+    used = np.unique(front)
+    remap = np.full(len(sv), -1)
+    remap[used] = np.arange(len(used))
+    s.face = add_mesh(bpy, "Face", sv[used], remap[front])
+    assert bpy.ops.facetissue.build_tissue(max_thickness=0.0, fill='WEIGHTED') == {'FINISHED'}
+    assert bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'}
+    print(f"the phantom's tissue: {s.tissue_report}")
+    # measured: 411 -> 0, mean 14.52 -> 14.58 mm, 5 pillars shortened (by 45%)
+    fixed = re.match(r"411 -> 0 inverted prisms, mean thickness 14.52 -> ([\d.]+) mm",
+                     s.tissue_report)
+    assert fixed and abs(float(fixed[1]) - 14.58) <= 0.03
+    shortened = re.search(r"(\d+) pillars shortened", s.tissue_report)
+    assert shortened is None or int(shortened[1]) <= 8
+    assert bpy.ops.facetissue.check_prisms() == {'FINISHED'}
+    assert s.tissue_report.startswith("0 of ")

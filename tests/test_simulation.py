@@ -151,7 +151,7 @@ def test_column_under_load_matches_the_series_springs():
     error = got / (dermal + muscle) - 1
     print(f"column: {got * 1e6:.3f} um, series {(dermal + muscle) * 1e6:.3f} um, "
           f"{error:+.2%}")
-    assert abs(error) < 0.01  # measured +0.78% (the slab's edges, 20 columns away)
+    assert abs(error) < 0.008  # measured +0.71% (the slab's edges, 20 columns away)
 
 
 def test_damped_energy_never_rises_and_bone_never_moves():
@@ -212,6 +212,8 @@ def test_displacement_grows_with_activation():
         moved.append(np.linalg.norm(solve.skin - ms.positions[:ms.n], axis=1).max())
     print("largest skin displacement (mm) by activation:", np.round(np.array(moved) / MM, 3))
     assert moved[0] == 0.0 and np.all(np.diff(moved) > 0)
+    np.testing.assert_allclose(np.array(moved) / MM, [0, 0.132, 0.260, 0.384, 0.505],
+                               atol=0.003)  # as measured
 
 
 # -- integration paths -------------------------------------------------------------------------
@@ -296,7 +298,7 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
     sim_mod, mus = core.simulation, core.muscles
     lm = mus.mediapipe_landmarks()
     results = {}
-    for name in ("smile", "browRaise", "frown", "browLower", "lipPucker"):
+    for name in mus.PRESETS:  # every preset at full activation
         solve = sim_mod.steady_state(sim, mus.preset(name), max_iterations=200)
         assert solve.converged, name
         assert not sim_mod.inverted_prisms(ms, solve.positions).any(), name
@@ -320,4 +322,22 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
     # pucker: the corners come in, the lips do not go back
     corners = [lm["mouth_corner.L"], lm["mouth_corner.R"]]
     inward = -np.sign(case.outer[corners, 0] - centre[0]) * results["lipPucker"][corners, 0]
+    print(f"frown, corners down {np.round(-results['frown'][corners, 2], 1)} mm; pucker, "
+          f"corners in {np.round(inward, 1)} mm")
     assert (inward > 1.0).all()
+    # The figures the README gives, pinned (measured: smile 6.3 / 6.2 mm, up 5.3; brows up
+    # 4.0; frown 5.6 / 5.3 mm down; pucker 2.2 / 2.5 mm in; lip gap 5.8 -> 12.4 mm)
+    smile = np.linalg.norm(results["smile"][corners], axis=1)
+    np.testing.assert_allclose(smile, [6.3, 6.2], atol=0.4)
+    np.testing.assert_allclose(results["smile"][corners, 2], 5.3, atol=0.4)
+    brows = [lm["brow_middle.L"], lm["brow_middle.R"]]
+    np.testing.assert_allclose(results["browRaise"][brows, 2], 4.0, atol=0.4)
+    np.testing.assert_allclose(-results["frown"][corners, 2], [5.6, 5.3], atol=0.4)
+    np.testing.assert_allclose(inward, [2.2, 2.5], atol=0.3)
+    # Nothing glues the lips: the inner lip gap (vertices 13 and 14) opens when the upper
+    # lip goes up.
+    both = {**mus.preset("mouthUpperUpLeft"), **mus.preset("mouthUpperUpRight")}
+    up = sim_mod.steady_state(sim, both, max_iterations=200).skin
+    rest, opened = (np.linalg.norm(x[13] - x[14]) / MM for x in (ms.positions, up))
+    print(f"the lips part: gap {rest:.1f} -> {opened:.1f} mm under mouthUpperUp")
+    assert rest == pytest.approx(5.8, abs=0.1) and opened == pytest.approx(12.4, abs=1.0)

@@ -42,7 +42,8 @@ def test_thickness_matches_the_exact_ray_ellipsoid_distance(phantom, phantom_cas
     err = np.abs(model.thickness.values - exact)[hit] / MM
     print(f"thickness error: median {np.median(err):.4f} mm, 95% {np.percentile(err, 95):.4f}"
           f" mm over {hit.sum()} vertices")
-    assert np.median(err) < 0.1 and np.percentile(err, 95) < 0.3
+    # measured 0.0070 / 0.0112 mm (the goal 0.1 / 0.3 mm)
+    assert np.median(err) < 0.008 and np.percentile(err, 95) < 0.013
     # The phantom's tissue is 10-40 mm; filled vertices sit in that range too.
     assert 0.009 < model.thickness.values.min() and model.thickness.values.max() < 0.045
 
