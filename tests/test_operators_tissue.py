@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT, SHARED_DATA, ft
+from conftest import IN_REAL_BLENDER, ROOT, SHARED_DATA, ft
 from shapes import box_wall, ridge_face
 
 pytestmark = pytest.mark.bpy
@@ -292,10 +292,11 @@ def test_the_phantoms_tissue_is_fixed_without_thinning(bpy_scene, phantom_dicom)
     assert bpy.ops.facetissue.build_tissue(max_thickness=0.0, fill='WEIGHTED') == {'FINISHED'}
     assert bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'}
     print(f"the phantom's tissue: {s.tissue_report}")
-    # measured: 411 -> 0, mean 14.52 -> 14.58 mm, 5 pillars shortened (by 45%)
+    # measured: 411 -> 0, mean 14.52 -> 14.58 mm, 5 pillars shortened by 45% (bpy 5.0);
+    # 14.52 -> 14.63 mm, none shortened (Blender 4.3)
     fixed = re.match(r"411 -> 0 inverted prisms, mean thickness 14.52 -> ([\d.]+) mm",
                      s.tissue_report)
-    assert fixed and abs(float(fixed[1]) - 14.58) <= 0.03
+    assert fixed and abs(float(fixed[1]) - (14.63 if IN_REAL_BLENDER else 14.58)) <= 0.02
     shortened = re.search(r"(\d+) pillars shortened", s.tissue_report)
     assert shortened is None or int(shortened[1]) <= 8
     assert bpy.ops.facetissue.check_prisms() == {'FINISHED'}
