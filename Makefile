@@ -41,13 +41,14 @@ test-slow: venv
 
 # The Blender-side tests inside a real Blender binary, with the extension installed
 # from the zip built for this machine's platform: BLENDER=/path/to/blender make test-blender
-# (the fast suite and the slow tests marked real_blender: the pipeline, the expressions,
-# LOCAL on the phantom, the chin and jaw; every slow test runs under bpy in test-slow)
+# (the fast tests that reach Blender data or a bundled wheel, and the slow ones marked
+# real_blender: the pipeline, the expressions, LOCAL on the phantom, the chin and jaw; the
+# core's plain-numpy tests and every slow test run under the bpy module in test and test-slow)
 test-blender:
 	$(TOOLS_PYTHON) tools/build.py --platform linux-x64 --cli "$(BLENDER) --command extension"
 	HOME=$$(mktemp -d) $(BLENDER) -b --factory-startup --python-exit-code 1 \
 	  --python tests/blender_session.py -- $$(ls dist/facetissue-*-linux_x64.zip | tail -1) tests \
-	  -m "not slow or real_blender"
+	  -m "((scene or wheels) and not slow) or real_blender"
 
 # The artist's side in a real Blender window (needs a display, e.g. real-blender exec --gui):
 # modal import, Esc cancels, progress in the status bar, one undo removes the import.

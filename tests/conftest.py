@@ -63,6 +63,18 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "real_blender: a slow test that the real Blender's "
                             "session (make test-blender) runs too, beside the fast ones")
     config.addinivalue_line("markers", "data(*paths): needs these files of ../shared/data")
+    config.addinivalue_line("markers", "scene: reads or writes Blender data (set for every "
+                            "test on the registered extension); make test-blender runs these")
+    config.addinivalue_line("markers", "wheels: exercises a bundled wheel's compiled code, so "
+                            "make test-blender runs it against the wheels in the zip")
+
+
+def pytest_collection_modifyitems(config, items):
+    # The core's own tests are plain numpy: the real Blender's session needs the ones that
+    # reach Blender data, and the bundled wheels (marked by hand).
+    for item in items:
+        if "registered" in item.fixturenames:
+            item.add_marker(pytest.mark.scene)
 
 
 def require_data(*paths) -> None:

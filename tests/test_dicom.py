@@ -22,6 +22,9 @@ from dicom_helpers import (
     transcode_series,
 )
 
+# pydicom and its codecs come from the bundled wheels in a real Blender
+pytestmark = pytest.mark.wheels
+
 
 def run(step, report=None):
     return core.progress.run(step, report)

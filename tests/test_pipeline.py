@@ -176,6 +176,7 @@ def test_bad_landmark_file(tmp_path):
         core.landmarks.read_pairs(str(bad))
 
 
+@pytest.mark.scene
 @pytest.mark.skipif(not IN_REAL_BLENDER, reason="blender --command needs the Blender "
                     "application (make test-blender)")
 def test_blender_command_line(face_obj, tmp_path):

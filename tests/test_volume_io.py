@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 from conftest import SIEMENS_DICOM, core
 
+# pydicom and its codecs come from the bundled wheels in a real Blender
+pytestmark = pytest.mark.wheels
+
 HERE = os.path.dirname(__file__)
 
 

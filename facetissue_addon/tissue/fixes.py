@@ -293,6 +293,16 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     return q
 
 
+def _cross(u, v):
+    """np.cross of (n, 3) arrays, the same products and differences, without its axis
+    bookkeeping (which costs more than the arithmetic on small arrays)."""
+    out = np.empty_like(u)
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
+
+
 BARRIER = 0.05  # the relative corner Jacobian untangle aims at, above MARGIN
 
 
@@ -318,28 +328,37 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         q[idx] = x.reshape(-1, 3)
         return q
 
+    # Every corner's gradient goes through one bincount per axis, in the order np.add.at
+    # would add them (the same sums to the last bit, without add.at's cost).
+    order = np.concatenate([prisms[:, j] for k in range(3) for j in (k, 1, 2, 0, k)])
+    n_points = len(start)
+
     def energy(x):
         q = unpack(x)
         qa, qb, qc = (q[prisms[:, k]] for k in range(3))
         e1, e2 = qb - qa, qc - qa
-        n_in = np.cross(e1, e2)
-        grad = np.zeros_like(q)
+        n_in = _cross(e1, e2)
         total = 0.0
+        outer_parts, inner_parts, own_parts = [], [], []
         for k, pk in enumerate((a, b, c)):
             w = pk - q[prisms[:, k]]  # the pillar at corner k
             # outer corner: J = n_out . w, dJ/dq_k = -n_out
             short = np.maximum(BARRIER - np.einsum("ij,ij->i", n_out, w) / scale, 0.0)
             total += weight * np.sum(short ** 2)
-            np.add.at(grad, prisms[:, k], (2 * weight * short / scale)[:, None] * n_out)
+            outer_parts.append((2 * weight * short / scale)[:, None] * n_out)
             # inner corner: J = (e1 x e2) . w
             short = np.maximum(BARRIER - np.einsum("ij,ij->i", n_in, w) / scale, 0.0)
             total += weight * np.sum(short ** 2)
             coef = (-2 * weight * short / scale)[:, None]
-            gb, gc = np.cross(e2, w), np.cross(w, e1)
-            np.add.at(grad, prisms[:, 1], coef * gb)
-            np.add.at(grad, prisms[:, 2], coef * gc)
-            np.add.at(grad, prisms[:, 0], -coef * (gb + gc))
-            np.add.at(grad, prisms[:, k], -coef * n_in)
+            gb, gc = _cross(e2, w), _cross(w, e1)
+            inner_parts += [coef * gb, coef * gc, -coef * (gb + gc)]
+            own_parts.append(-coef * n_in)
+        # np.add.at's order: per corner k, the outer term, then b, c, a, then its own
+        parts = []
+        for k in range(3):
+            parts += [outer_parts[k], *inner_parts[3 * k:3 * k + 3], own_parts[k]]
+        values = np.concatenate(parts)
+        grad = np.stack([np.bincount(order, values[:, i], n_points) for i in range(3)], 1)
         r = q[idx] - outer[idx]
         lr = np.linalg.norm(r, axis=1)
         change = (lr - length[idx]) / ref
