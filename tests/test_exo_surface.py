@@ -11,6 +11,18 @@ def skull(phantom_import):
     return phantom_import.bone.vertices.astype(np.float64), phantom_import.bone.faces
 
 
+@pytest.fixture(scope="module")
+def map512(skull):
+    """The phantom skull's 512 x 512 height map centred on its axis, its suggested mask,
+    and the biharmonic fill under it: shared, as two tests measure the same fill."""
+    v, f = skull
+    hm = core.heightmap
+    frame = hm.frame_for(v, 512, 512, (0.0, 0.0))
+    radius = hm.radial_map(v, f, frame)
+    bad = hm.suggest_bad_cells(radius, frame)
+    return frame, radius, bad, core.exo_surface.fill_biharmonic(radius, bad, True)
+
+
 SKULL_OBJ = SHARED_DATA / "skull-yahoojapan" / "skull_low_resolution.obj"
 
 
@@ -49,51 +61,48 @@ def test_closed_exo_surface_over_the_holes(skull, phantom):
         assert (outward > 0).mean() > 0.99
 
 
-def test_exo_surface_accuracy_on_the_phantom(skull, phantom):
+def test_exo_surface_accuracy_on_the_phantom(map512, phantom):
     """Away from the holes the exo-surface keeps the input skull's accuracy; in them the
     biharmonic fill follows the analytic skull and the report's neighbour mean sags."""
     exo = core.exo_surface
-    v, f = skull
-    hm = core.heightmap
-    frame = hm.frame_for(v, 512, 512, (0.0, 0.0))
-    radius = hm.radial_map(v, f, frame)
-    bad = hm.suggest_bad_cells(radius, frame)
+    frame, radius, bad, filled = map512
     outer = phantom.outer_skull_distance
     on_skull = (radius > 0) & ~bad
     pts = frame.points(radius.astype(np.float64))
     input_error = np.median(outer(pts[on_skull]))  # sampled points lie on the input mesh
-    exo_pts, _tris = exo.grid_mesh(exo.fill_biharmonic(radius, bad, True), frame)
+    exo_pts, _tris = exo.grid_mesh(filled, frame)
     far = ~phantom.near_features(exo_pts.astype(np.float64), margin_mm=2.0)
     added = np.median(outer(exo_pts[far].astype(np.float64))) - input_error
     print(f"input {input_error * 1000:.3f} mm, exo-surface adds {added * 1000:.3f} mm")
     assert added < 0.0001
     holes = (radius == 0)
-    bi = frame.points(exo.fill_biharmonic(radius, bad, True).astype(np.float64))[holes]
+    bi = frame.points(filled.astype(np.float64))[holes]
     mean = frame.points(exo.fill_by_badness(radius, bad, True).astype(np.float64))[holes]
     bi_err, mean_err = np.median(outer(bi)), np.median(outer(mean))
     print(f"in the holes: biharmonic {bi_err * 1000:.2f} mm, badness {mean_err * 1000:.2f} mm")
     assert bi_err < input_error + 0.0005
 
 
-def test_holes_are_filled_from_their_rims_painted_or_not(skull, phantom):
+def test_holes_are_filled_from_their_rims_painted_or_not(map512, phantom):
     """Rim cells see the hole's wall, below the outer surface: every fill recomputes them,
     so a fresh (unpainted) biharmonic fill no longer follows them into the hole."""
     exo = core.exo_surface
-    v, f = skull
     hm = core.heightmap
-    frame = hm.frame_for(v, 512, 512, (0.0, 0.0))
-    radius = hm.radial_map(v, f, frame)
+    frame, radius, _suggested_bad, suggested_fill = map512
     holes = radius == 0
     outer = phantom.outer_skull_distance
 
     def error(fill, bad):
-        e = outer(frame.points(fill(radius, bad, True).astype(np.float64))[holes])
+        return fill_error(fill(radius, bad, True))
+
+    def fill_error(filled):
+        e = outer(frame.points(filled.astype(np.float64))[holes])
         return float(np.median(e)), float(e.max())
 
     rims = hm.hole_rims(radius, frame)
     assert (rims >= holes).all() and rims.sum() > holes.sum()
     bi, badness = error(exo.fill_biharmonic, rims), error(exo.fill_by_badness, rims)
-    suggested = error(exo.fill_biharmonic, hm.suggest_bad_cells(radius, frame))
+    suggested = fill_error(suggested_fill)
     old = error(exo.fill_biharmonic, holes)
     print(f"hole error (median, max mm): unpainted biharmonic {bi[0] * 1000:.2f}, "
           f"{bi[1] * 1000:.2f}; badness {badness[0] * 1000:.2f}, {badness[1] * 1000:.2f}; "
