@@ -131,3 +131,17 @@ def test_steep_ridges_are_fixed_without_thinning(kind, max_thickness, measured):
     assert fix.after == 0 and int(core.fixes.stored_inverted(verts, fix.inner, tris).sum()) == 0
     assert abs(fix.mean_after / fix.mean_before - 1) < 0.01  # measured within 0.1%
     assert ratio.min() > 0.85 and fix.shortened == 0
+
+
+def test_untangle_runs_on_one_blas_thread_and_gives_the_threads_back():
+    from threadpoolctl import threadpool_info
+
+    import scipy.optimize  # noqa: F401  (loads scipy's own OpenBLAS)
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    before = blas_threads()
+    with core.threads.one_blas_thread():
+        assert blas_threads() and set(blas_threads()) == {1}
+    assert blas_threads() == before

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FaceTissueError
+from ..threads import one_blas_thread
 from .prisms import Topology, fan_fronts, inverted_prisms, topology
 
 # -- fixing inverted prisms --------------------------------------------------------------------
@@ -377,8 +378,9 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         grad[idx] += (2 * change / ref)[:, None] * r / np.maximum(lr, 1e-300)[:, None]
         return total, grad[idx].ravel()
 
-    result = minimize(energy, inner[idx].ravel(), jac=True, method="L-BFGS-B",
-                      options={"maxiter": iterations})
+    with one_blas_thread():
+        result = minimize(energy, inner[idx].ravel(), jac=True, method="L-BFGS-B",
+                          options={"maxiter": iterations})
     return unpack(result.x)
 
 
