@@ -187,6 +187,8 @@ def main():
                   f"{solve['cold']:6.2f} / {solve['direct']:.2f} s  ratio "
                   f"{solve['cold'] / solve['direct']:.2f} (goal <= 0.5 s; the next "
                   f"{solve['warm']:.2f} s)")
+            print(f"  LOCAL on the tissue (30 mm cap)              "
+                  f"{steps.get('LOCAL fix', np.nan):6.2f} s (goal <= 3 s)")
             print(f"  {mine['fix']}")
 
 

@@ -149,9 +149,10 @@ def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
         step(7, f"adapting the face to {onto}", "adaptation")
         _call(bpy.ops.facetissue.adapt_face, "adaptation", target=surface)
         summary["adaptation"] = s.adapt_report
-    step(8, "tissue", "tissue and LOCAL fix")
+    step(8, "tissue", "tissue")
     _call(bpy.ops.facetissue.build_tissue, "tissue", max_thickness=max_thickness)
     summary["tissue"] = s.tissue_report
+    step(8, "fixing inverted prisms", "LOCAL fix")
     _call(bpy.ops.facetissue.fix_inverted, "fixing inverted prisms", method='LOCAL')
     summary["fix"] = s.tissue_report
     # A face without UVs or landmarks still makes a tissue: these two only say why not.

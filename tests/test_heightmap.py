@@ -46,3 +46,18 @@ def test_theta_starts_at_the_face_and_turns_toward_patient_left(skull, phantom):
     assert front[1] < -0.06 and abs(front[0]) < 1e-3  # column 0 looks at the face (-Y)
 
 
+
+
+@pytest.mark.parametrize("rows, cols", [(3, 3), (5, 5), (6, 9), (7, 4), (30, 61), (31, 60)])
+def test_grey_closing_by_runs_is_scipys_to_the_last_bit(rows, cols):
+    from scipy import ndimage
+
+    yy, xx = np.ogrid[-1:1:rows * 1j, -1:1:cols * 1j]
+    disc = (yy ** 2 + xx ** 2) <= 1.0
+    rng = np.random.default_rng(rows * 100 + cols)
+    for shape in [(40, 50), (90, 230)]:
+        image = rng.normal(size=shape).round(3)  # ties too
+        ours = core.heightmap.grey_closing(image, disc)
+        assert np.array_equal(ours, ndimage.grey_closing(image, footprint=disc))
+    with pytest.raises(ValueError, match="one run"):
+        core.heightmap.grey_closing(image, np.array([[1, 0, 1], [1, 1, 1], [1, 1, 1]], bool))

@@ -240,6 +240,46 @@ def _rasterise(a: np.ndarray, b: np.ndarray, row: np.ndarray, frame: CylinderFra
 
 # -- masks -------------------------------------------------------------------------------
 
+def _filter_by_runs(image: np.ndarray, footprint: np.ndarray, maximum: bool,
+                    origin: tuple[int, int]) -> np.ndarray:
+    """ndimage's grey max (min) filter, mode 'reflect', for a footprint whose rows are
+    runs (a disc): a 1-D running filter per run length, in linear time, then the rows'
+    shifts. The same values as ndimage's, whose cost grows with the footprint's area."""
+    from scipy import ndimage
+
+    rows, cols = footprint.shape
+    c0, c1 = rows // 2 + origin[0], cols // 2 + origin[1]
+    padded = np.pad(image, ((rows, rows), (cols, cols)), mode="symmetric")
+    running = ndimage.maximum_filter1d if maximum else ndimage.minimum_filter1d
+    pick = np.maximum if maximum else np.minimum
+    h, w = image.shape
+    by_length: dict[int, list[tuple[int, int]]] = {}
+    for a in range(rows):
+        on = np.flatnonzero(footprint[a])
+        if not len(on):
+            continue
+        if on[-1] - on[0] + 1 != len(on):
+            raise ValueError("each row of the footprint must be one run")
+        by_length.setdefault(len(on), []).append((a - c0, cols + on[0] - c1))
+    out = None
+    for length, shifts in by_length.items():
+        run = running(padded, size=length, axis=1, origin=-(length // 2))  # [j, j+length)
+        for dy, start in shifts:
+            part = run[rows + dy:rows + dy + h, start:start + w]
+            out = part.copy() if out is None else pick(out, part, out=out)
+    return out
+
+
+def grey_closing(image: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    """``scipy.ndimage.grey_closing(image, footprint=footprint)`` for a footprint whose
+    rows are runs, to the last bit, 8x faster for the 30 mm disc on a head's map."""
+    fp = np.asarray(footprint, bool)
+    # grey_dilation mirrors the footprint, and moves an even side's centre by one
+    dilated = _filter_by_runs(image, fp[::-1, ::-1], True,
+                              tuple(0 if n & 1 else -1 for n in fp.shape))
+    return _filter_by_runs(dilated, fp, False, (0, 0))
+
+
 def suggest_bad_cells(radius: np.ndarray, frame: CylinderFrame, depth: float = 0.004,
                       width: float = 0.03, rim: float = 0.003) -> np.ndarray:
     """No-hit cells and cavities: cells well below a closing of their neighbourhood.
@@ -248,8 +288,6 @@ def suggest_bad_cells(radius: np.ndarray, frame: CylinderFrame, depth: float = 0
     cavity (orbits, nasal aperture); the result grows by ``rim`` (metres) over the
     rounded rims of the holes, so the fill starts from the skull's full height.
     """
-    from scipy import ndimage
-
     wrap = frame.full_circle
     r_mean = float(np.median(radius[radius > 0])) if (radius > 0).any() else 0.0
     cols = max(int(round(width / max(frame.d_theta * max(r_mean, 1e-6), 1e-9))), 3)
@@ -262,7 +300,7 @@ def suggest_bad_cells(radius: np.ndarray, frame: CylinderFrame, depth: float = 0
     pad_c = cols if wrap else 0
     padded = np.pad(base, ((rows, rows), (0, 0)), mode="edge")
     padded = np.pad(padded, ((0, 0), (pad_c, pad_c)), mode="wrap" if wrap else "edge")
-    closed = ndimage.grey_closing(padded, footprint=disc)
+    closed = grey_closing(padded, disc)
     closed = closed[rows:rows + radius.shape[0], pad_c:pad_c + radius.shape[1]]
     return grown(~hit | (closed - base > depth), radius, frame, rim)
 
