@@ -54,6 +54,18 @@ def closest_on_mesh(vertices: np.ndarray, triangles: np.ndarray, candidates: int
     return closest
 
 
+def welded(vertices: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
+    """(N,) for each vertex the first one at its place (itself when alone): the one vertex
+    that formats splitting a surface (STL's every triangle, glTF's UV seams) made many.
+    ``tolerance`` 0: the same coordinates exactly, else within a grid of that step."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    if not len(v):
+        return np.zeros(0, np.int64)
+    keys = v if tolerance <= 0 else np.round(v / tolerance)
+    _u, first, same = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    return first[same.ravel()]
+
+
 def largest_piece(vertices: np.ndarray, triangles: np.ndarray,
                   tolerance: float = 1e-7) -> tuple[np.ndarray, int]:
     """(kept vertices mask, number of pieces dropped): the largest connected piece of a
@@ -65,10 +77,9 @@ def largest_piece(vertices: np.ndarray, triangles: np.ndarray,
     t = np.asarray(triangles, np.int64)
     if not len(t):
         return np.zeros(len(v), bool), 0
-    _u, same = np.unique(np.round(v / tolerance).astype(np.int64), axis=0, return_inverse=True)
-    same = same.ravel()
+    same = welded(v, tolerance)
     tt = same[t]
-    n = int(same.max()) + 1
+    n = len(v)
     a = np.concatenate([tt[:, 0], tt[:, 1]])
     b = np.concatenate([tt[:, 1], tt[:, 2]])
     graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))

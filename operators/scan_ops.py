@@ -13,6 +13,7 @@ from ..scene.importers import (
     file_units_size,
     import_mesh,
     keep_largest_piece,
+    merge_duplicates,
     removed_on_error,
     set_units,
 )
@@ -60,7 +61,9 @@ class FACETISSUE_OT_import_scan(bpy.types.Operator, ImportHelper):
         path = bpy.path.abspath(self.filepath)
         with removed_on_error():
             obj, guess = import_mesh(context, path, self.units, self.scale, ct_skin_size(context))
-            # a scan's loose pieces (a hand, hair, the chair) are not the face
+            # a scan's loose pieces (a hand, hair, the chair) are not the face; its pieces
+            # are told after the vertices a format split are one again
+            merged = merge_duplicates(obj) if self.role == 'SCAN' else 0
             pieces, loose = keep_largest_piece(obj) if self.role == 'SCAN' else (0, 0)
         if self.role == 'SCAN':
             s.scan = obj
@@ -72,6 +75,8 @@ class FACETISSUE_OT_import_scan(bpy.types.Operator, ImportHelper):
                 f"{size * 100:.1f} cm across, {describe_colour(obj)}")
         if guess is not None:
             text += f" ({guess.text()})"
+        if merged:
+            text += f"; joined {merged:,} vertices the file had split"
         if pieces:
             text += (f"; dropped {pieces} loose piece{'s' if pieces > 1 else ''} "
                      f"({loose:,} vertices)")

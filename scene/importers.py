@@ -130,6 +130,30 @@ def keep_largest_piece(obj) -> tuple[int, int]:
     return dropped, gone
 
 
+def merge_duplicates(obj) -> int:
+    """The vertices a file split joined again (STL stores every triangle on its own, glTF
+    splits at UV seams and sharp edges): a scan is one surface, its seams no holes. UVs
+    and corner colours stay on the corners; a merged vertex keeps one of its (equal)
+    point colours. Returns how many vertices went."""
+    import bmesh
+
+    from ..facetissue_addon.geometry import welded
+    from .meshes import mesh_vertices
+
+    me = obj.data
+    v = mesh_vertices(me)
+    if not len(v) or (welded(v) == np.arange(len(v))).all():
+        return 0
+    bm = bmesh.new()
+    bm.from_mesh(me)
+    # only what lies at one place: far below any scan's vertex spacing
+    bmesh.ops.remove_doubles(bm, verts=bm.verts, dist=1e-7 * max(un.diagonal(v), 1e-30))
+    bm.to_mesh(me)
+    bm.free()
+    me.update()
+    return len(v) - len(me.vertices)
+
+
 def set_units(obj, scale: float) -> None:
     """The object rescaled from the units it was read in to ``scale`` metres per unit."""
     scale_object(obj, scale / float(obj.get("ft_metres_per_unit", 1.0)))

@@ -85,6 +85,23 @@ def test_no_match_between_surfaces_facing_apart():
     assert np.abs(result.vertices[:, 2] - 0.002).max() < 0.05 * MM  # onto the top only
 
 
+def test_a_target_split_at_every_triangle_fits_as_the_whole_one():
+    """Issue 19: STL stores each triangle on its own, glTF splits at UV seams. The split
+    target has the same fit as the joined one: its seams are no edges, its normals smooth."""
+    v, t = patch()
+    tv, tt = bump_target()
+    soup = (tv[tt].reshape(-1, 3), np.arange(tt.size).reshape(-1, 3))
+    whole, split = run_fit(v, t, (tv, tt)), run_fit(v, t, soup)
+    probe = v + [0.0, 0.0, 0.01]
+    a, b = core.adaptation.mesh_target(tv, tt)(probe), core.adaptation.mesh_target(*soup)(probe)
+    gap = np.abs(split.vertices - whole.vertices).max()
+    print(f"split target: {b.on_boundary.mean():.0%} of matches on its edge (joined "
+          f"{a.on_boundary.mean():.0%}), fits {gap:.1e} m apart")
+    np.testing.assert_array_equal(a.on_boundary, b.on_boundary)
+    np.testing.assert_allclose(b.normals, a.normals, atol=1e-12)
+    assert gap < 1e-9
+
+
 @pytest.mark.bpy
 def test_far_targets_and_bad_settings_are_refused():
     ad = core.adaptation

@@ -233,6 +233,52 @@ def write_binary_ply(path, v, f, rgb):
         fh.write(face.tobytes())
 
 
+def write_binary_stl(path, v, f):
+    """Every triangle on its own, as STL stores them (no shared vertices)."""
+    tri = np.zeros(len(f), [("n", "<f4", 3), ("p", "<f4", (3, 3)), ("a", "<u2")])
+    tri["p"] = v[f]
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    tri["n"] = n / np.linalg.norm(n, axis=1, keepdims=True)
+    with open(path, "wb") as fh:
+        fh.write(b"Face Tissue test scan".ljust(80, b" "))
+        fh.write(np.uint32(len(f)).tobytes())
+        fh.write(tri.tobytes())
+
+
+def write_glb(path, v, f, uv, rgb):
+    """A binary glTF of triangles that share no vertex (as a scanner's texture atlas splits
+    them): ``v`` (N, 3) and ``f`` (F, 3) as the file holds them (glTF: Y up), ``uv`` and
+    ``rgb`` (linear, 0-1) per corner (F, 3, 2) and (F, 3, 3)."""
+    import json
+
+    pos = np.ascontiguousarray(v[f].reshape(-1, 3), "<f4")
+    tex = np.ascontiguousarray(uv.reshape(-1, 2), "<f4")
+    col = np.ascontiguousarray(rgb.reshape(-1, 3), "<f4")
+    blobs = [pos.tobytes(), tex.tobytes(), col.tobytes()]
+    offsets = np.cumsum([0] + [len(b) for b in blobs])
+    doc = {
+        "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": "scan"}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "TEXCOORD_0": 1,
+                                                   "COLOR_0": 2}}]}],
+        "buffers": [{"byteLength": int(offsets[-1])}],
+        "bufferViews": [{"buffer": 0, "byteOffset": int(o), "byteLength": len(b)}
+                        for o, b in zip(offsets, blobs)],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
+             "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()},
+            {"bufferView": 1, "componentType": 5126, "count": len(tex), "type": "VEC2"},
+            {"bufferView": 2, "componentType": 5126, "count": len(col), "type": "VEC3"}],
+    }
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    body = b"".join(blobs)
+    with open(path, "wb") as fh:
+        fh.write(b"glTF" + np.array([2, 12 + 8 + len(text) + 8 + len(body)], "<u4").tobytes())
+        fh.write(np.array([len(text), 0x4E4F534A], "<u4").tobytes() + text)
+        fh.write(np.array([len(body), 0x004E4942], "<u4").tobytes() + body)
+
+
 @pytest.fixture
 def head_scene(bpy_scene):
     """The face-like head of tests/scan_cases.py as the CT skin (no turn maps it onto
@@ -339,3 +385,102 @@ def test_a_textured_obj_in_mm_facing_away_upper_face_only(head_scene, tmp_path):
           f"{np.percentile(err, 95) * 1000:.4f} mm")
     # measured 0.0020 / 0.0026 mm (the goal 0.3 / 0.6)
     assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.005e-3
+
+
+# STL and glTF: formats that split the surface (STL every triangle, glTF at UV seams; a
+# scanner's atlas has many), in a random pose and unit. Truth: the pose the test drew.
+UNIT_OF = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+# Blender's importers: STL keeps the file's axes, glTF turns its Y up into Z up
+TO_BLENDER = {"stl": np.eye(3), "glb": np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])}
+
+
+def _scan_colour(p):
+    """A colour (linear, 0-1) of CT-frame points: a gradient, so a corner's is known."""
+    return np.clip((p - [-0.08, -0.11, -0.1]) / 0.2, 0.0, 1.0)
+
+
+def _scan_uv(p, right):
+    """UVs of CT-frame points, two islands (the face's halves): the midline a seam."""
+    uv = (p[:, [0, 2]] + 0.1) / 0.2 * [0.5, 1.0]
+    return uv + np.where(right, 0.5, 0.0)[:, None] * [1.0, 0.0]
+
+
+def _write_split_scan(kind, folder, seed):
+    """The face-front scan with its hole under the nose and a loose disc below the chin,
+    posed and scaled at random, as ``kind`` (stl or glb): (path, pose, unit, face vertices)."""
+    import scan_cases as sc
+
+    rng = np.random.default_rng(seed)
+    v, f = sc.face_scan()
+    disc_u, disc_f = sc.sphere_grid(12, 6)
+    verts = np.concatenate([v, disc_u * [0.01, 0.01, 0.002] + [0.0, -0.10, -0.12]])
+    faces = np.concatenate([f, disc_f + len(v)])
+    pose = sc.random_pose(rng)
+    unit = str(rng.choice(list(UNIT_OF)))
+    q = sc.apply(pose, verts) / UNIT_OF[unit]  # the file's coordinates
+    path = folder / f"scan.{kind}"
+    if kind == "stl":
+        write_binary_stl(path, q, faces)
+    else:
+        corners = verts[faces]
+        right = np.repeat(corners.mean(axis=1)[:, 0] > 0, 3)
+        uv = _scan_uv(corners.reshape(-1, 3), right) * [1.0, -1.0] + [0.0, 1.0]  # glTF's V
+        write_glb(path, q, faces, uv, _scan_colour(corners.reshape(-1, 3)))
+    return path, pose, unit, v
+
+
+def _truth(world, kind, pose):
+    """Where the imported vertices (world, metres) belong on the CT: the drawn pose undone."""
+    q = world @ TO_BLENDER[kind]  # back to the file's axes (the inverse of a rotation)
+    return (q - pose[:3, 3]) @ pose[:3, :3]
+
+
+@pytest.mark.parametrize("kind,seed", [("stl", 11), ("glb", 12)])
+def test_a_split_scan_is_one_piece_again_with_its_uvs_and_colours(head_scene, tmp_path, kind,
+                                                                 seed):
+    import scan_cases as sc
+
+    bpy, md = head_scene
+    path, pose, unit, v = _write_split_scan(kind, tmp_path, seed)
+    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    s = bpy.context.scene.facetissue
+    print(f"{kind} in {unit}: {s.scan_report}")
+    assert f": {unit})" in s.scan_report and "dropped 1 loose piece" in s.scan_report
+    me = s.scan.data
+    # every vertex of the face once: the soup joined, the disc gone, nothing else merged
+    assert len(me.vertices) == len(v) and len(me.polygons) == len(sc.face_scan()[1])
+    truth = _truth(md.world_vertices(s.scan), kind, pose)
+    from scipy.spatial import cKDTree
+
+    d, _i = cKDTree(v).query(truth)
+    assert d.max() < 1e-6  # each at one of the face's own vertices (float32 in the file)
+    if kind == "glb":
+        assert "joined" in s.scan_report
+        loops, _starts = md.mesh_polygons(me)
+        p = truth[loops]
+        right = np.repeat(p.reshape(-1, 3, 3).mean(axis=1)[:, 0] > 0, 3)
+        # the seam's corners keep their own island's UVs, every corner its colour
+        np.testing.assert_allclose(md.uv_array(me), _scan_uv(p, right), atol=1e-5)
+        colour = me.color_attributes.active_color
+        assert colour.domain == 'CORNER'
+        rgba = np.empty(len(colour.data) * 4, np.float32)
+        colour.data.foreach_get("color", rgba)
+        np.testing.assert_allclose(rgba.reshape(-1, 4)[:, :3], _scan_colour(p), atol=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind,seed", [("stl", 21), ("glb", 22)])
+def test_a_split_scan_registers_from_a_random_pose_and_unit(head_scene, tmp_path, kind, seed):
+    bpy, md = head_scene
+    path, pose, unit, _v = _write_split_scan(kind, tmp_path, seed)
+    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    s = bpy.context.scene.facetissue
+    assert f": {unit})" in s.scan_report
+    truth = _truth(md.world_vertices(s.scan), kind, pose)
+    assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
+    print(s.scan_report)
+    assert "global search" in s.scan_report
+    err = np.linalg.norm(md.world_vertices(s.scan) - truth, axis=1)
+    print(f"{kind} in {unit}: error median {np.median(err) * 1000:.4f}, 95% "
+          f"{np.percentile(err, 95) * 1000:.4f} mm")
+    assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import FaceTissueError
-from ..geometry import closest_on_mesh
+from ..geometry import closest_on_mesh, welded
 from ..progress import Progress, Step, scaled
 from ..tissue.prisms import fan_fronts, topology, vertex_normals
 from .registration import fit_transform, refine_icp
@@ -425,10 +425,14 @@ def mesh_target(vertices: np.ndarray, triangles: np.ndarray) -> Nearest:
     t = np.asarray(triangles, np.int64).reshape(-1, 3)
     if len(t) == 0:
         raise FaceTissueError("the target has no faces: a surface to fit onto needs triangles")
+    # One vertex where the file split it (STL, glTF's UV seams): a seam is no edge, and
+    # its normal is both sides'
+    same = welded(v)
+    joined = same[t]
     boundary_vertex = np.zeros(len(v), bool)
-    boundary_vertex[topology(t, len(v)).boundary.ravel()] = True
-    boundary_face = boundary_vertex[t].any(axis=1)
-    vertex_n = vertex_normals(v, t)
+    boundary_vertex[topology(joined, len(v)).boundary.ravel()] = True
+    boundary_face = boundary_vertex[joined].any(axis=1)
+    vertex_n = vertex_normals(v, joined)[same]
     closest = closest_on_mesh(v, t)
 
     def nearest(points: np.ndarray) -> Match:
