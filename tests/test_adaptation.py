@@ -163,6 +163,45 @@ def test_millimetres_and_metres_give_the_same_fit():
         run_fit(v, t, (tv, tt), metres_per_unit=0.0)
 
 
+def bump_normals(p, height=0.02, sigma=0.025):
+    z = height * np.exp(-(p[:, 0] ** 2 + p[:, 1] ** 2) / (2 * sigma ** 2))
+    n = np.stack([p[:, 0] * z / sigma ** 2, p[:, 1] * z / sigma ** 2, np.ones(len(p))], axis=1)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+@pytest.mark.bpy
+def test_the_pillars_take_the_skins_normals_where_the_scan_lies_on_it():
+    """Issue 19: a scan's normals carry its noise (0.1 mm on a 1.5 mm grid tilts them by
+    degrees), and the tissue's pillars follow the stored normals: where the scan lies on
+    the CT skin they are the skin's, where it holds what the CT does not (a part 6 mm off
+    it, hair), its own. Truth: the analytic bump's normals."""
+    ad = core.adaptation
+    v, t = patch()
+    skin = bump_target()
+    sv, st = bump_target()
+    sv = sv + [0.0, 0.0, 1.0] * np.random.default_rng(4).normal(0, 0.1 * MM, (len(sv), 1))
+    hair = sv[:, 1] > 0.04
+    sv[hair, 2] += 6 * MM
+    scan = ad.mesh_target(sv, st)
+
+    def tilt(a, where):
+        cos = np.einsum("ij,ij->i", a.normals[where], bump_normals(a.vertices[where]))
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+    both = core.progress.run(ad.adapt(v, t, ad.both_targets(scan, ad.mesh_target(*skin))))
+    alone = core.progress.run(ad.adapt(v, t, scan))
+    on = core.adaptation.inner_vertices(t, len(v)) & (v[:, 1] < 0.03)
+    print(f"pillar tilt on the skin: {np.median(tilt(both, on)):.3f} / {tilt(both, on).max():.3f}"
+          f" deg (the scan's own {np.median(tilt(alone, on)):.2f} / {tilt(alone, on).max():.2f})")
+    # measured 0.020 / 0.103 deg, the scan's own 1.83 / 5.96
+    assert tilt(both, on).max() < 0.2 and np.median(tilt(alone, on)) > 1.2
+    # on the hair (points on it, 6 mm off the skin), the scan's own normals
+    on_hair = sv[hair & (np.abs(sv[:, 0]) < 0.05) & (sv[:, 1] < 0.08)]
+    match = ad.both_targets(scan, ad.mesh_target(*skin))(on_hair)
+    assert not match.second.any()
+    np.testing.assert_allclose(match.pillar_normals, scan(on_hair).normals, atol=1e-12)
+
+
 def test_part_of_a_face_follows_the_scan_where_it_covers_and_the_skin_elsewhere():
     """Issue 19: the scan is the upper face with a hole under the nose; the face follows
     it there and the CT skin (both targets) elsewhere, instead of stopping where the scan

@@ -488,6 +488,8 @@ def test_thickness_from_a_scan_run_is_the_ct_skin_runs(bpy_scene, siemens_face, 
     diff = np.abs(scan_run - ct_run)
     print(f"landmark thickness, scan run against CT-skin run: median {np.median(diff) / MM:.3f}"
           f", at most {diff.max() / MM:.3f} mm")
-    # measured 0.412 median, 1.844 mm at most: the goal (0.5 mm at most) is not met yet;
-    # both fits lie on their targets (0.03 mm median), the faces differ along the skin
-    assert np.median(diff) < 0.45 * MM and diff.max() < 2.0 * MM
+    # measured 0.100 median, 0.389 mm at most (sm). The pillars take the CT skin's
+    # normals where the scan lies on it: with the scan's own (15 degrees off the skin's at
+    # a sliver of the re-meshed scan, at mso left) it was 0.149 / 0.836 mm. What is left:
+    # the two faces lie 0.35 mm apart along the skin (median), 0.6 mm at sm.
+    assert np.median(diff) < 0.15 * MM and diff.max() < 0.5 * MM

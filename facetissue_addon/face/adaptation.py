@@ -54,6 +54,8 @@ class Match:
     normals: np.ndarray  # (K, 3) unit, outward
     on_boundary: np.ndarray  # (K,) bool: on a triangle that touches the target's boundary
     second: np.ndarray | None = None  # (K,) bool: from the second target (both_targets)
+    # (K, 3) the normals the tissue's pillars take, where not ``normals`` (both_targets)
+    pillar_normals: np.ndarray | None = None
 
 
 Nearest = Callable[[np.ndarray], Match]
@@ -397,7 +399,7 @@ def adapt(vertices: np.ndarray, triangles: np.ndarray, nearest: Nearest,
     normals = vertex_normals(x, tris)
     facing = np.einsum("ij,ij->i", normals, last.normals) >= cos_max
     on = used & ~last.on_boundary & facing
-    normals[on] = last.normals[on]
+    normals[on] = (last.normals if last.pillar_normals is None else last.pillar_normals)[on]
     ratio = edge_ratios(x0, x, edges)
     flipped = int(flipped_triangles(x0, x, tris, skip_slivers=True).sum())
     notes = []
@@ -449,7 +451,14 @@ def mesh_target(vertices: np.ndarray, triangles: np.ndarray) -> Nearest:
 def both_targets(first: Nearest, second: Nearest, gate: float = 0.002) -> Nearest:
     """The first target (the scan) where it covers, the second (the CT skin it is
     registered onto) where it does not: past its edge, in its holes, or where the
-    scan's closest point is more than ``gate`` farther than the skin's."""
+    scan's closest point is more than ``gate`` farther than the skin's.
+
+    The pillars' normals (``Match.pillar_normals``) are the second's wherever it lies
+    within ``gate``: the two are one surface there, and a scan's normals carry its mesh's
+    irregularity and its noise (15 degrees off the skin's at a sliver of a re-meshed
+    scan), which would tilt the tissue's pillars and so change the thickness; the scan's
+    own only where it holds what the CT does not (hair, clothes). The matching keeps the
+    scan's own normals (its points' planes)."""
 
     def nearest(points: np.ndarray) -> Match:
         a, b = first(points), second(points)
@@ -457,8 +466,10 @@ def both_targets(first: Nearest, second: Nearest, gate: float = 0.002) -> Neares
         db = np.linalg.norm(b.points - points, axis=1)
         use_b = a.on_boundary | (da > db + gate)
         pick = use_b[:, None]
-        return Match(np.where(pick, b.points, a.points), np.where(pick, b.normals, a.normals),
-                     np.where(use_b, b.on_boundary, a.on_boundary), use_b)
+        normals = np.where(pick, b.normals, a.normals)
+        return Match(np.where(pick, b.points, a.points), normals,
+                     np.where(use_b, b.on_boundary, a.on_boundary), use_b,
+                     np.where((db <= gate)[:, None], b.normals, normals))
 
     return nearest
 
