@@ -340,17 +340,24 @@ def kd_nearest(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0.0) ->
     return nearest
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+def _frames(normals: np.ndarray) -> np.ndarray:
+    """(A, 3, 3) right-handed frames whose third columns are the unit ``normals`` (A, 3)."""
+    n = np.asarray(normals, np.float64)
+    helper = np.eye(3)[np.argmin(np.abs(n), axis=1)]
+    u = np.cross(helper, n)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return np.stack([u, np.cross(n, u), n], axis=2)
 
 
-def _frame(normal: np.ndarray) -> np.ndarray:
-    """A right-handed 3x3 whose third column is ``normal``."""
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    u = np.cross(helper, normal)
-    u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(normal, u), normal], axis=1)
+def _turns(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(A, T, 3, 3): each unit axis turned by each angle (Rodrigues)."""
+    a = np.asarray(axes, np.float64)
+    k = np.zeros((len(a), 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
+    k -= k.transpose(0, 2, 1)
+    s, c = np.sin(angles), 1.0 - np.cos(angles)
+    return (np.eye(3) + s[None, :, None, None] * k[:, None]
+            + c[None, :, None, None] * (k @ k)[:, None])
 
 
 def spread(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -361,39 +368,102 @@ def spread(points: np.ndarray, spacing: float) -> np.ndarray:
 
 
 TURNS = 12
+SEARCH_GRID = 0.003  # metres: the step of the distance grid that scores the search's starts
 POSES_PER_ANCHOR = 2 * TURNS  # both signs of the normal, each turned TURNS times
+
+
+PATCH_RADIUS = 0.04  # metres: the patch whose mean plane lays a start on the skin
+
+
+def patch_normals(points: np.ndarray, centres: np.ndarray, radius: float = PATCH_RADIUS,
+                  spacing: float = 0.004) -> np.ndarray:
+    """(C, 3) unit normals of the mean planes of ``points`` within ``radius`` of each
+    centre (the points thinned to one per ``spacing`` cube first, so a dense part does not
+    tilt them); the sign is arbitrary."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, np.float64)
+    p = p[spread(p, spacing)]
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    near = cKDTree(p).query_ball_point(c, radius)
+    rows = np.repeat(np.arange(len(c)), [len(n) for n in near])
+    cols = np.concatenate([np.asarray(n, np.int64) for n in near]) if len(rows) else \
+        np.zeros(0, np.int64)
+    count = np.maximum(np.bincount(rows, minlength=len(c)), 1)[:, None]
+    mean = np.stack([np.bincount(rows, p[cols, k], len(c)) for k in range(3)], 1) / count
+    d = p[cols] - mean[rows]
+    cov = np.zeros((len(c), 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            cov[:, i, j] = cov[:, j, i] = np.bincount(rows, d[:, i] * d[:, j], len(c))
+    _w, vec = np.linalg.eigh(cov)
+    return vec[:, :, 0]  # the least spread direction
 
 
 def candidate_poses(scan: np.ndarray, skin: np.ndarray, skin_normals: np.ndarray,
                     spacing: float = 0.02, turns: int = TURNS) -> np.ndarray:
-    """(K, 4, 4) rigid starts: the scan's principal frame (its flattest axis, either
-    sign, as the patch's normal) laid on skin points every ``spacing`` along their
-    normal, turned about it in ``turns`` steps; the scan's central point on the skin
-    point."""
+    """(K, 4, 4) rigid starts: the scan's central point laid on skin points every
+    ``spacing``, the mean plane of the scan's patch around it (PATCH_RADIUS, either side)
+    on the mean plane of the skin's patch there, turned about its normal in ``turns``
+    steps. Patch planes, not the scan's flattest axis on the skin's normal at a point: a
+    nose or a chin tilts a point's normal by tens of degrees, a patch's little. Ordered
+    by skin point, then sign, then turn."""
     c = scan.mean(axis=0)
     _s, _sv, vt = np.linalg.svd(scan - c, full_matrices=False)
     b = vt.T.copy()  # columns: the principal axes, the flattest last
-    if np.linalg.det(b) < 0:
-        b[:, 1] *= -1
     # the scan point nearest the flattest axis through the centroid
     off = scan - c
     radial = off - np.outer(off @ b[:, 2], b[:, 2])
     centre = scan[int(np.argmin(np.linalg.norm(radial, axis=1)))]
-    flips = (b, b @ np.diag([1.0, -1.0, -1.0]))
+    n = patch_normals(scan, centre)[0]
+    n *= np.sign(n @ b[:, 2]) or 1.0
+    u = b[:, 0] - (b[:, 0] @ n) * n
+    u /= np.linalg.norm(u)
+    b = np.stack([u, np.cross(n, u), n], axis=1)
+    flips = np.stack([b, b @ np.diag([1.0, -1.0, -1.0])])  # (2, 3, 3)
     anchors = spread(skin, spacing)
-    out = []
-    for a in anchors:
-        t = _frame(skin_normals[a])
-        for bs in flips:
-            r0 = t @ bs.T
-            for k in range(turns):
-                r = _rotation(skin_normals[a], 2 * np.pi * k / turns) @ r0
-                m = np.eye(4)
-                m[:3, :3] = r
-                m[:3, 3] = skin[a] - r @ centre
-                out.append(m)
-    return np.array(out)
+    normals = patch_normals(skin, skin[anchors])
+    normals *= np.where(np.einsum("ij,ij->i", normals, skin_normals[anchors]) < 0, -1.0,
+                        1.0)[:, None]
+    laid = _frames(normals)[:, None] @ flips.transpose(0, 2, 1)[None]  # (A, 2, 3, 3)
+    turned = _turns(normals, 2 * np.pi * np.arange(turns) / turns)  # (A, T, 3, 3)
+    r = turned[:, None] @ laid[:, :, None]  # (A, 2, T, 3, 3)
+    out = np.zeros((*r.shape[:3], 4, 4))
+    out[..., :3, :3] = r
+    out[..., :3, 3] = skin[anchors][:, None, None] - r @ centre
+    out[..., 3, 3] = 1.0
+    return out.reshape(-1, 4, 4)
 
+
+def distance_field(points: np.ndarray, cap: float, spacing: float = 0.002,
+                   max_cells: int = 8_000_000):
+    """A function: world points (..., 3) -> their distance to the nearest of ``points``,
+    each up to ``cap``, read from a grid (a Euclidean distance transform; coarser than
+    ``spacing`` when the grid would hold more than ``max_cells``). Thousands of poses are
+    scored so in a fraction of what a k-d tree takes; to the grid's step."""
+    from scipy.ndimage import distance_transform_edt
+
+    p = np.asarray(points, np.float64)
+    lo = p.min(axis=0) - cap - spacing
+    extent = p.max(axis=0) + cap + spacing - lo
+    spacing = max(spacing, float(np.cbrt(np.prod(extent) / max_cells)))
+    shape = np.ceil(extent / spacing).astype(np.int64) + 1
+    empty = np.ones(shape, bool)
+    i = np.round((p - lo) / spacing).astype(np.int64)
+    empty[i[:, 0], i[:, 1], i[:, 2]] = False
+    grid = np.minimum(distance_transform_edt(empty, sampling=spacing), cap).astype(np.float32)
+
+    flat = grid.ravel()
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+
+    def distance(q: np.ndarray) -> np.ndarray:
+        j = np.rint((np.asarray(q) - lo) * (1.0 / spacing)).astype(np.int64)
+        # the grid's rim lies farther than the cap from every point: a point beyond it
+        # reads the rim
+        np.clip(j, 0, shape - 1, out=j)
+        return flat[j @ strides]
+
+    return distance
 
 
 @dataclass
@@ -403,6 +473,7 @@ class ScanRegistration:
     overlap: float  # share of the scan within OVERLAP_GATE of the skin
     start: str  # how the start was found
     candidates: int  # how many starts the search tried
+    centred: bool = False  # the global search's winner was the centred guess, not its own
 
     @property
     def fits(self) -> bool:
@@ -416,7 +487,7 @@ def overlap_share(points: np.ndarray, nearest: Nearest, gate: float = OVERLAP_GA
 
 def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.ndarray,
                   name: str = "the scan", pairs: tuple[np.ndarray, np.ndarray] | None = None,
-                  exact: Nearest | None = None, keep_top: int = 48,
+                  exact: Nearest | None = None, keep_top: int = 16,
                   trim: float = 0.3) -> ScanRegistration:
     """The rigid pose of a scan (world points, metres) on the CT skin, from any start.
 
@@ -428,8 +499,6 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     parts (hair, neck, clothes) the CT may not. Raises FaceTissueError naming ``name``
     when no pose puts most of the scan on the skin.
     """
-    from scipy.spatial import cKDTree
-
     scan = np.asarray(scan, np.float64)
     sv = np.asarray(skin_vertices, np.float64)
     if len(scan) < 10:
@@ -438,7 +507,7 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     coarse = kd_nearest(sv, skin_faces, spacing=0.004)
     final_nearest = exact or fast
     body = sample(scan, 20000)
-    few = sample(scan, 2000)
+    few = sample(scan, 1000)
     starts: list[np.ndarray]
     tried = 1
     if pairs is not None and len(pairs[0]) >= 3:
@@ -448,41 +517,44 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
         starts = [np.eye(4)]
         how = "from where it was"
     else:
-        tree = cKDTree(sv[spread(sv, 0.004)])
+        field = distance_field(sv, 0.02, SEARCH_GRID)
         probe = sample(scan, 200)
         poses = candidate_poses(scan, sv, vertex_normals(sv, skin_faces))
         tried = len(poses)
-        moved = np.einsum("kij,nj->kni", poses[:, :3, :3], probe) + poses[:, None, :3, 3]
-        d, _i = tree.query(moved.reshape(-1, 3), distance_upper_bound=0.02)
         # truncated, not trimmed: a pose must put all the scan near the skin, not the
-        # smooth part of it only
-        score = np.minimum(d, 0.02).reshape(len(poses), -1).mean(axis=1)
+        # smooth part of it only (in chunks: the moved probes of every pose are many)
+        score = np.concatenate([
+            field(probe @ chunk[:, :3, :3].transpose(0, 2, 1)
+                  + chunk[:, None, :3, 3]).mean(axis=1)
+            for chunk in np.array_split(poses, max(1, len(poses) // 2000))])
         # the best turn of each skin point, then the best points: near copies of one
         # wrong pose must not crowd out the right one
         per_anchor = score.reshape(-1, POSES_PER_ANCHOR)
         top = np.argmin(per_anchor, axis=1)
         anchors = np.argsort(per_anchor[np.arange(len(top)), top])[:keep_top]
         best = anchors * POSES_PER_ANCHOR + top[anchors]
-        some = sample(scan, 500)
-        short = [refine_icp(some, poses[k], coarse, "RIGID", iterations=12, trim=trim)
+        some = sample(scan, 300)
+        short = [refine_icp(some, poses[k], coarse, "RIGID", iterations=10, trim=trim)
                  for k in best]
         ranks = [truncated_distance(some, r.matrix, coarse, 0.003) for r in short]
-        starts = [short[k].matrix for k in np.argsort(ranks)[:5]]
+        starts = [short[k].matrix for k in np.argsort(ranks)[:3]]
         # and the scanner-in-front guess of a CT in patient space (the face along -Y)
         centred = np.eye(4)
         centred[:3, 3] = centred_start(scan, sv)
         starts.append(centred)
         how = f"from a global search over {tried} starts"
-    results = [refine_icp(few, m, coarse, "RIGID", iterations=30, trim=trim) for m in starts]
+    results = [refine_icp(few, m, coarse, "RIGID", iterations=20, trim=trim) for m in starts]
     # the one that puts the most of the scan closest: a cap of 1 mm tells a face on the
     # face from one on a smooth part of the head
     ranks = [truncated_distance(few, r.matrix, coarse, 0.001) for r in results]
-    best = results[int(np.argmin(ranks))]
+    won = int(np.argmin(ranks))
+    best = results[won]
     final = refine_icp(body, best.matrix, final_nearest, "RIGID", iterations=30, trim=0.2)
     m = final.matrix
     moved = body @ m[:3, :3].T + m[:3, 3]
     out = ScanRegistration(m, surface_rms(moved, final_nearest, 0.2),
-                           overlap_share(moved, final_nearest), how, tried)
+                           overlap_share(moved, final_nearest), how, tried,
+                           tried > 1 and won == len(starts) - 1)
     if not out.fits:
         raise FaceTissueError(
             f"{name} does not fit the CT skin in any pose ({how}): at best "
