@@ -295,6 +295,37 @@ def test_a_ply_scan_in_the_cts_frame_stays_and_gives_its_vertex_colours(bpy_scen
     assert "256x256" in s.reflectance_report
 
 
+@pytest.mark.slow
+@needs_siemens
+def test_the_siemens_scan_registers_from_any_pose_by_the_search_alone(bpy_scene, siemens_face,
+                                                                      tmp_path):
+    """Issue 19: the global search's own starts ended at 38% overlap on the Siemens skin,
+    and its scan (8 degrees off) registered only through the centred guess. Now the
+    search's own starts find it, as it comes and turned at random (where that guess
+    cannot help). Truth: the scanner's frame and the random pose."""
+    import scan_cases as sc
+
+    bpy = bpy_scene
+    s = open_blend(bpy, siemens_face)
+    m = md()
+    skin_v, skin_f = m.world_vertices(s.ct_skin), m.mesh_triangles(s.ct_skin.data)
+    path = synthetic_scan.make_scan(ft, skin_v, skin_f, tmp_path / "scan")
+    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    world = m.world_vertices(s.scan).astype(np.float64)
+    to_ct = synthetic_scan.scanner_to_ct()
+    truth = world @ to_ct[:3, :3].T + to_ct[:3, 3]
+    for label, pose in (("as it comes", np.eye(4)),
+                        ("turned at random", sc.random_pose(np.random.default_rng(31)))):
+        moved = sc.apply(pose, world)
+        r = core("registration").register_scan(moved, skin_v, skin_f, name="scan")
+        err = np.linalg.norm(sc.apply(r.matrix, moved) - truth, axis=1)
+        print(f"Siemens scan {label}: {r.start}, the centred guess won: {r.centred}; "
+              f"overlap {r.overlap:.0%}; error median {np.median(err) / MM:.5f}, max "
+              f"{err.max() / MM:.5f} mm")
+        assert not r.centred and r.overlap > 0.99
+        assert err.max() < 0.001 * MM  # measured 0.00005 mm both
+
+
 @needs_siemens
 def test_thickness_report_in_the_panel_and_in_files(bpy_scene, siemens_face, tmp_path):
     import json

@@ -335,7 +335,7 @@ def test_a_binary_ply_in_metres_y_up_turned_with_a_hole_and_a_loose_piece(head_s
     assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3
 
 
-@pytest.mark.slow  # measured 49 s: the whole search runs before it gives up
+@pytest.mark.slow  # measured 5.5 s (49 s before the search was sped up): it all runs
 def test_a_sphere_is_refused_and_nothing_moves(head_scene, tmp_path):
     import scan_cases as sc
 
@@ -483,4 +483,5 @@ def test_a_split_scan_registers_from_a_random_pose_and_unit(head_scene, tmp_path
     err = np.linalg.norm(md.world_vertices(s.scan) - truth, axis=1)
     print(f"{kind} in {unit}: error median {np.median(err) * 1000:.4f}, 95% "
           f"{np.percentile(err, 95) * 1000:.4f} mm")
+    # measured 0.0021 / 0.0030 (STL), 0.0019 / 0.0030 mm (glTF); the goal 0.3 / 0.6
     assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3

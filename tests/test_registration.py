@@ -237,3 +237,40 @@ def test_a_mirrored_fit_is_turned_into_the_nearest_rotation():
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
         # the nearest rotation turns the least stretched axis back: q itself
         np.testing.assert_allclose(r, q, atol=1e-12)
+
+
+def test_the_search_grid_reads_distances_to_its_step():
+    """The global search scores its starts on a grid of distances to the skin: within a
+    grid step of the true distance (analytic: a plane), the cap beyond it and outside."""
+    reg = core.registration
+    x, y = np.meshgrid(np.linspace(-0.1, 0.1, 201), np.linspace(-0.1, 0.1, 201))
+    plane = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)  # 1 mm apart
+    field = reg.distance_field(plane, 0.02, 0.003)
+    rng = np.random.default_rng(0)
+    q = np.c_[rng.uniform(-0.09, 0.09, (2000, 2)), rng.uniform(-0.03, 0.03, 2000)]
+    d = field(q)
+    truth = np.minimum(np.abs(q[:, 2]), 0.02)
+    print(f"grid distance error: median {np.median(np.abs(d - truth)) * 1000:.2f}, max "
+          f"{np.abs(d - truth).max() * 1000:.2f} mm")
+    assert np.abs(d - truth).max() < 0.003  # one step (measured 2.50 mm at most)
+    assert (field(np.array([[0.0, 0.0, 5.0], [-3.0, 0.2, 0.0]])) == 0.02).all()
+    # a grid that would be too big takes a coarser step (a whole-body CT's skin): here
+    # 10,000 cells, a step of 6.5 mm (measured 6.38 mm at most)
+    coarse = np.abs(reg.distance_field(plane, 0.02, 0.003, max_cells=10000)(q) - truth)
+    print(f"on the coarse grid: max {coarse.max() * 1000:.2f} mm")
+    assert 0.003 < coarse.max() < 0.0065
+
+
+def test_patch_normals_are_their_mean_planes():
+    reg = core.registration
+    import scan_cases as sc
+
+    unit, _f = sc.sphere_grid(200, 100)
+    ball = unit * 0.09
+    centres = ball[::997]
+    n = reg.patch_normals(ball, centres)
+    radial = centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    cos = np.abs(np.einsum("ij,ij->i", n, radial))
+    print(f"patch normals against the sphere's: {np.degrees(np.arccos(cos.min())):.3f} deg "
+          "at most")
+    assert cos.min() > np.cos(np.radians(1.0))
