@@ -492,10 +492,12 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     """The rigid pose of a scan (world points, metres) on the CT skin, from any start.
 
     With 3 or more pairs (scan points, skin points) they give the start. Else, when the
-    scan already lies on the skin, where it is; else a global search: every start of
-    ``candidate_poses`` scored by the trimmed mean distance of a small sample, the best
-    ``keep_top`` refined by a short trimmed ICP, the best of those by a longer one on more
-    of the scan. Trimmed (``trim``) throughout: a scan covers part of the skin and holds
+    scan already lies on the skin, where it is; else a global search on subsamples of the
+    scan: every start of ``candidate_poses`` scored by the truncated mean distance of 200
+    of its points (read from ``distance_field``), the best ``keep_top`` (one per skin
+    point) refined by a short trimmed ICP on 300, the best 3 of those and the centred
+    guess by a longer one on 1000; the final ICP on the scan itself (up to 20,000 of its
+    points). Trimmed (``trim``) throughout: a scan covers part of the skin and holds
     parts (hair, neck, clothes) the CT may not. Raises FaceTissueError naming ``name``
     when no pose puts most of the scan on the skin.
     """
