@@ -59,11 +59,21 @@ def welded(vertices: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
     that formats splitting a surface (STL's every triangle, glTF's UV seams) made many.
     ``tolerance`` 0: the same coordinates exactly, else within a grid of that step."""
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
-    if not len(v):
-        return np.zeros(0, np.int64)
     keys = v if tolerance <= 0 else np.round(v / tolerance)
-    _u, first, same = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    return first[same.ravel()]
+    out = np.arange(len(v))
+    # one number per vertex, the same for copies: only vertices sharing it are compared
+    # row by row (most meshes have no copies, and a row-wise unique of all is slow)
+    k = keys @ np.array([1.0, np.sqrt(2.0), np.pi])
+    order = np.argsort(k, kind="stable")
+    same_k = k[order][1:] == k[order][:-1]
+    shared = np.zeros(len(v), bool)
+    shared[order[1:][same_k]] = shared[order[:-1][same_k]] = True
+    if shared.any():
+        rows = np.flatnonzero(shared)
+        _u, first, same = np.unique(keys[rows], axis=0, return_index=True,
+                                    return_inverse=True)
+        out[rows] = rows[first[same.ravel()]]
+    return out
 
 
 def largest_piece(vertices: np.ndarray, triangles: np.ndarray,
