@@ -309,16 +309,18 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
-def kd_nearest(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0.0) -> Nearest:
+def kd_nearest(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0.0,
+               normals: np.ndarray | None = None) -> Nearest:
     """Fast approximate nearest surface points: the nearest vertex, moved in its tangent
     plane towards the query (no farther than an edge), with the vertex normal.
     ``spacing`` > 0: of the vertices one per cube that size (a coarse, quicker stand-in:
-    a k-d tree of a dense surface answers queries off it slowly)."""
+    a k-d tree of a dense surface answers queries off it slowly). ``normals``: the
+    vertex normals when already known."""
     from scipy.spatial import cKDTree
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    normals = vertex_normals(v, f)
+    normals = vertex_normals(v, f) if normals is None else normals
     edge = float(np.median(np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1)))
     if spacing > edge:
         keep = spread(v, spacing)
@@ -505,8 +507,9 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     sv = np.asarray(skin_vertices, np.float64)
     if len(scan) < 10:
         raise FaceTissueError(f"{name}: {len(scan)} vertices are too few to register")
-    fast = kd_nearest(sv, skin_faces)
-    coarse = kd_nearest(sv, skin_faces, spacing=0.004)
+    skin_normals = vertex_normals(sv, skin_faces)
+    fast = kd_nearest(sv, skin_faces, normals=skin_normals)
+    coarse = kd_nearest(sv, skin_faces, spacing=0.004, normals=skin_normals)
     final_nearest = exact or fast
     body = sample(scan, 20000)
     few = sample(scan, 1000)
@@ -521,7 +524,7 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     else:
         field = distance_field(sv, 0.02, SEARCH_GRID)
         probe = sample(scan, 200)
-        poses = candidate_poses(scan, sv, vertex_normals(sv, skin_faces))
+        poses = candidate_poses(scan, sv, skin_normals)
         tried = len(poses)
         # truncated, not trimmed: a pose must put all the scan near the skin, not the
         # smooth part of it only (in chunks: the moved probes of every pose are many)
