@@ -134,9 +134,8 @@ def test_steep_ridges_are_fixed_without_thinning(kind, max_thickness, measured):
 
 
 def test_untangle_runs_on_one_blas_thread_and_gives_the_threads_back():
-    from threadpoolctl import threadpool_info
-
     import scipy.optimize  # noqa: F401  (loads scipy's own OpenBLAS)
+    from threadpoolctl import threadpool_info
 
     def blas_threads():
         return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]

@@ -61,3 +61,19 @@ def test_grey_closing_by_runs_is_scipys_to_the_last_bit(rows, cols):
         assert np.array_equal(ours, ndimage.grey_closing(image, footprint=disc))
     with pytest.raises(ValueError, match="one run"):
         core.heightmap.grey_closing(image, np.array([[1, 0, 1], [1, 1, 1], [1, 1, 1]], bool))
+
+
+def test_a_frame_by_default_is_centred_on_the_box_and_cuts_its_first_and_last_rows():
+    """An off-centre box (x 10..30 mm, y -50..-10 mm, z 5..105 mm): the axis through the
+    middle of its footprint, and the first and last rows a hair inside its ends, so
+    both cut the mesh (rows on the ends would meet it edge-on)."""
+    hm = core.heightmap
+    box = np.array([[x, y, z] for x in (0.01, 0.03) for y in (-0.05, -0.01)
+                    for z in (0.005, 0.105)])
+    frame = hm.frame_for(box, 64, 11)
+    assert frame.center == pytest.approx((0.02, -0.03), abs=1e-15)
+    (z0, z1), pad = frame.z_range, 0.1 * 1e-4
+    assert z0 == pytest.approx(0.005 + pad, abs=1e-12) and z1 == pytest.approx(0.105 - pad,
+                                                                               abs=1e-12)
+    assert frame.shape == (11, 64) and frame.full_circle
+    assert frame.d_z == pytest.approx((0.1 - 2 * pad) / 10, rel=1e-12)
