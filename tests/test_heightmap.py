@@ -77,3 +77,45 @@ def test_a_frame_by_default_is_centred_on_the_box_and_cuts_its_first_and_last_ro
                                                                                abs=1e-12)
     assert frame.shape == (11, 64) and frame.full_circle
     assert frame.d_z == pytest.approx((0.1 - 2 * pad) / 10, rel=1e-12)
+
+
+def elliptic_tube(a=0.06, b=0.09, segments=720, z=(0.0, 0.1)):
+    """A closed elliptic tube about the z axis, x = a sin t, y = -b cos t (the frame's
+    theta), as (vertices, triangles)."""
+    t = np.arange(segments) * 2 * np.pi / segments
+    ring = np.stack([a * np.sin(t), -b * np.cos(t)], 1)
+    v = np.concatenate([np.c_[ring, np.full(segments, z[0])], np.c_[ring, np.full(segments, z[1])]])
+    k = np.arange(segments)
+    n = (k + 1) % segments
+    tris = np.concatenate([np.stack([k, n, segments + n], 1),
+                           np.stack([k, segments + n, segments + k], 1)])
+    return v, tris
+
+
+def ellipse_radius(theta, a=0.06, b=0.09):
+    return 1.0 / np.sqrt((np.sin(theta) / a) ** 2 + (np.cos(theta) / b) ** 2)
+
+
+@pytest.mark.parametrize("theta_range", [(0.0, 2 * np.pi), (0.3, 1.9), (4.0, 5.5)])
+def test_each_cell_holds_the_radius_its_own_ray_meets(theta_range):
+    """Full circle and parts of it: every cell the radius of the ellipse at its own theta
+    (analytic), none written from segments outside the frame's range."""
+    hm = core.heightmap
+    v, tris = elliptic_tube()
+    frame = hm.CylinderFrame((0.0, 0.0), theta_range, (0.01, 0.09), (5, 97))
+    radius = hm.radial_map(v, tris, frame).astype(np.float64)
+    truth = np.broadcast_to(ellipse_radius(frame.thetas()), radius.shape)
+    # the chords of 720 segments lie within 1.3 um of the ellipse; float32 adds 5 nm
+    assert np.abs(radius - truth).max() < 1.5e-6
+
+
+def test_cylinder_uv_puts_each_cell_centre_on_its_texel():
+    hm = core.heightmap
+    frame = hm.CylinderFrame((0.01, -0.02), (0.0, 2 * np.pi), (0.0, 0.12), (7, 16))
+    rows, cols = frame.shape
+    i, j = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    theta, z = frame.thetas()[j.ravel()], frame.heights()[i.ravel()]
+    points = np.stack([0.01 + 0.05 * np.sin(theta), -0.02 - 0.05 * np.cos(theta), z], 1)
+    uv = hm.cylinder_uv(points, np.arange(len(points)), frame)  # one corner per polygon
+    np.testing.assert_allclose(uv[:, 0], (j.ravel() + 0.5) / cols, atol=1e-12)
+    np.testing.assert_allclose(uv[:, 1], (i.ravel() + 0.5) / rows, atol=1e-12)
