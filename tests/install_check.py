@@ -16,7 +16,7 @@ import sys
 
 BUNDLED = {"skimage", "scipy", "fast_simplification", "pydicom", "nrrd", "nibabel", "tifffile",
            "PIL", "imageio", "networkx", "lazy_loader", "meshio", "rich", "pylibjpeg", "libjpeg",
-           "_libjpeg", "openjpeg", "_openjpeg", "rle"}
+           "_libjpeg", "openjpeg", "_openjpeg", "rle", "threadpoolctl"}
 
 
 class OnlyFrom(importlib.abc.MetaPathFinder):
