@@ -271,6 +271,7 @@ def predict(sim: Simulation, segments, transforms, activations=None,
     a = activation_vector(sim.muscles.muscles, activations)
     steps = increments or increments_for(transforms)
     force = bone_force(sim, transforms)
+    lu = sim._factor(None, sim.x0, np.zeros_like(a), None, None)  # minimise's, at rest
     x = sim.x0.copy()
     before = [Rigid() for _ in transforms]
     unconverged = []
@@ -280,10 +281,11 @@ def predict(sim: Simulation, segments, transforms, activations=None,
         s = min(done + ds, 1.0)
         now = [t.part(s) for t in transforms]
         # the step's own motion of each segment carries its nodes to the start
-        start = carried(x, n, vertex_labels, [relative(b, c) for b, c in zip(before, now)])
+        rigid = carried(x, n, vertex_labels, [relative(b, c) for b, c in zip(before, now)])
         pose(sim, vertex_labels, now)
-        if not np.isfinite(sim.energy(start, a)):
-            start = x.copy()  # the carried start folds a prism: from where the tissue is
+        start = _start(sim, x, rigid, a, lu)
+        if start is None:
+            start = x.copy()  # every start folds a prism: from where the tissue is
             start[ms.fixed] = sim.anchor[ms.fixed]
             if not np.isfinite(sim.energy(start, a)):
                 if ds <= 1.0 / (4 * MAX_INCREMENTS):
@@ -294,11 +296,15 @@ def predict(sim: Simulation, segments, transforms, activations=None,
                 ds *= 0.5  # a shorter increment: the tissue follows closer behind
                 continue
         solve = sim.minimise(start, a, None, None, max_iterations, key=None,
-                             force_scale=force)
+                             force_scale=force, preconditioner=lu)
+        # the last factorisation made on the way is the nearest to the next increment
+        if solve.preconditioner is not None:
+            lu = solve.preconditioner
         taken += 1
         if not solve.converged:
             unconverged.append(round(s, 4))
         x, before, done = solve.positions, now, s
+        ds = min(2.0 * ds, 1.0 / steps)  # past what folded, longer increments again
     rest_skin = sim.x0[:n]
     skin = solve.skin
     flips = int(flipped_triangles(rest_skin, skin, ms.triangles, vertex_labels,
@@ -314,6 +320,21 @@ def predict(sim: Simulation, segments, transforms, activations=None,
             result.report[label] = (d, b, d / b if b > 1e-9 else None)
     reset(sim)  # the model (cached by the operators) back at rest
     return result
+
+
+def _start(sim: Simulation, x, rigid, a, lu):
+    """Newton's start for an increment (the bone already posed): of the segments' nodes
+    carried rigidly (exact when all the bone moves as one) and the tissue's linear
+    response to the bone's move (smooth across a segment's edge, where the rigid carry
+    shears the prisms), the one of lower energy; None when both fold a prism."""
+    best, lowest = None, np.inf
+    for trial in (rigid, sim.follow(x, a, sim.anchor, lu)):
+        trial = trial.copy()
+        trial[sim.ms.fixed] = sim.anchor[sim.ms.fixed]
+        e = sim.energy(trial, a)
+        if e < lowest:
+            best, lowest = trial, e
+    return best
 
 
 def reset(sim: Simulation) -> None:

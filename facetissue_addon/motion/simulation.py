@@ -495,8 +495,12 @@ class Simulation:
         if lips is not None:
             lp, ln, lk = self.lip_pairs[lips[0]], self.lip_normal[lips[0]], self.lip_k[lips[0]]
 
-        def matvec(v):
+        def matvec(v, moved=None):
+            """H v on the free DOFs; with ``moved`` (3N, 3), the fixed nodes' moves too
+            (their coupling into the free nodes)."""
             full = np.zeros((m, 3))
+            if moved is not None:
+                full[fixed] = moved[fixed]
             full[free] = v.reshape(-1, 3)
             dv = np.asarray(ct @ full)
             hd = radial[:, None] * u * np.einsum("ij,ij->i", u, dv)[:, None] + geo[:, None] * dv
@@ -522,6 +526,26 @@ class Simulation:
             return (out[free] + np.einsum("kij,kj->ki", blocks, v.reshape(-1, 3))).ravel()
 
         return matvec
+
+    def follow(self, x: np.ndarray, a: np.ndarray, target: np.ndarray, lu,
+               tolerance: float = 1e-2) -> np.ndarray:
+        """``x`` with its fixed nodes moved to ``target``'s and its free nodes by their
+        linear response (H_ff dx_f = -H_fb dx_b, by conjugate gradients preconditioned
+        with ``lu``): a start for Newton that spreads a bone's move over the tissue, where
+        carrying nodes rigidly shears the prisms at a segment's edge."""
+        fixed = self.ms.fixed
+        moved = np.zeros_like(x)
+        moved[fixed] = target[fixed] - x[fixed]
+        out = x.copy()
+        out[fixed] = target[fixed]
+        if not np.any(moved):
+            return out
+        matvec = self._operator(x, a, self._skull(x), None)
+        rhs = -matvec(np.zeros(self.dofs), moved)
+        reach = 2.0 * float(np.abs(moved).max())  # at negative curvature, no further
+        p, _k, _status = _pcg(matvec, lu.solve, rhs, tolerance, CG_LIMIT, reach)
+        out[self.free] += p.reshape(-1, 3)
+        return out
 
     def hessian(self, x: np.ndarray, a: np.ndarray, contact=None,
                 inertia_diag: np.ndarray | None = None) -> sp.csc_matrix:
@@ -589,11 +613,12 @@ class Simulation:
     def minimise(self, x: np.ndarray, a: np.ndarray, load=None, inertia=None,
                  max_iterations: int = 50, key=None, tolerance: float = FORCE_TOLERANCE,
                  step_tolerance: float = STEP_TOLERANCE, keep: bool = False,
-                 force_scale: float = 0.0) -> Solve:
+                 force_scale: float = 0.0, preconditioner=None) -> Solve:
         """Newton's method on the energy from ``x``; ``key`` names the cached factorisation
         (the rest Hessian, with the inertia of a step ``h`` when stepping). ``keep``: a
         factorisation made on the way replaces it (the live preview, whose next call
-        starts near where this one ended)."""
+        starts near where this one ended). ``preconditioner``: a factorisation to start
+        with instead (one made nearer ``x``, as a bone's next increment has)."""
         x = x.copy()
         fixed = self.ms.fixed
         x[fixed] = self.anchor[fixed]
@@ -605,7 +630,8 @@ class Simulation:
         # caller states (a moved bone's pull)
         scale = max(self._force_scale(a, load), force_scale)
         made = self.factorisations
-        lu = self._factor(key, self.x0, np.zeros_like(a), None, inertia_diag)
+        lu = preconditioner if preconditioner is not None else self._factor(
+            key, self.x0, np.zeros_like(a), None, inertia_diag)
         solve = Solve(x, x[:self.n])
         scale = (scale, tolerance, step_tolerance)
         solve = self._newton(solve, x, a, load, inertia, inertia_diag, lu, scale, made,
