@@ -184,6 +184,13 @@ def pose(sim: Simulation, vertex_labels: np.ndarray, transforms) -> None:
             normal[upper == k] = normal[upper == k] @ t.rotation.T
         sim.lip_normal = normal
     _pose_muscles(sim, vertex_labels, transforms)
+    # a bone triangle across a cut (its bone nodes on different pieces) is torn, no bone:
+    # the guard keeps the tissue above it no more (its lower triangle's corners)
+    lower = sim.guard[:, :3]
+    lab = np.asarray(vertex_labels)[lower % n]
+    torn = (lower >= 2 * n).all(axis=1) & (lab != lab[:, :1]).any(axis=1)
+    sim.unguarded = np.zeros(sim.guard.shape, bool)
+    sim.unguarded[torn, 3:] = True
     if sim.nearest is None:
         return
     q, nrm, shape = (a.copy() for a in sim.skull_rest)
@@ -311,7 +318,7 @@ def predict(sim: Simulation, segments, transforms, activations=None,
                                   transforms).sum())
     result = Prediction(solve, skin, np.linalg.norm(skin - rest_skin, axis=1), taken,
                         not unconverged, solve.residual, unconverged,
-                        int(inverted_prisms(ms, solve.positions).sum()), flips)
+                        int(inverted_prisms(ms, solve.positions, sim.unguarded).sum()), flips)
     if mediapipe.is_mediapipe(n, ms.face_triangles if ms.face_triangles is not None
                               else ms.triangles):
         bone = np.linalg.norm(sim.anchor[2 * n:] - sim.x0[2 * n:], axis=1)

@@ -127,13 +127,22 @@ def checked_wedges(ms: MassSpring) -> tuple[np.ndarray, np.ndarray]:
     return wedges, np.concatenate([ms.wedge_prism, np.flatnonzero(whole)])
 
 
-def inverted_prisms(ms: MassSpring, positions: np.ndarray) -> np.ndarray:
+def inverted_prisms(ms: MassSpring, positions: np.ndarray,
+                    unguarded: np.ndarray | None = None) -> np.ndarray:
     """(F,) bool: prisms of the model inverted at ``positions``: a corner Jacobian of the
     whole prism or of one of its layers <= 0, or a layer's volume <= 0 (for a sliding
-    prism, its dermal-fatty layer: its fascia slides over the bone)."""
+    prism, its dermal-fatty layer: its fascia slides over the bone). ``unguarded``
+    (``Simulation.unguarded``): corners on a bone triangle torn by a cut, not counted
+    (nor the volume of a layer on one)."""
     wedges, prism = checked_wedges(ms)
-    bad = (_corners(positions, wedges, gradient=False) <= 0).any(axis=1)
-    bad[:len(ms.wedges)] |= wedge_volumes(positions, ms.wedges) <= 0
+    j = _corners(positions, wedges, gradient=False)
+    if unguarded is not None:
+        j[unguarded] = 1.0
+    bad = (j <= 0).any(axis=1)
+    volume_bad = wedge_volumes(positions, ms.wedges) <= 0
+    if unguarded is not None:
+        volume_bad &= ~unguarded[:len(ms.wedges)].any(axis=1)
+    bad[:len(ms.wedges)] |= volume_bad
     return np.bincount(prism, bad, len(ms.triangles)) > 0
 
 
@@ -219,6 +228,9 @@ class Simulation:
         self.muscles = MuscleForces.of(ms, muscles, nearest)
         self.guard = checked_wedges(ms)[0]
         self.guard_rest = _corners(x0, self.guard, gradient=False)
+        # (G, 6) corners the guard leaves alone: those on a bone triangle torn by a cut
+        # between bone segments (``segments.pose``), which is no bone
+        self.unguarded = np.zeros(self.guard.shape, bool)
         self.guard_mu = ms.volume_constant * 0.25 * float(np.median(np.abs(ms.rest_volume)))
         self.mass = ms.masses
         self.damping = ms.damping
@@ -373,25 +385,33 @@ class Simulation:
         where = np.flatnonzero(inside)
         return self.free[where], depth[where], grad[where], where
 
-    def _guard(self, x):
+    def _guard(self, x, derivatives: bool = True):
         """The folding guard: (energy, active wedges (A, 6), their corner gradients
         (A, 6, 6, 3), dE/dJ (A, 6), d2E/dJ2 (A, 6)); None once a corner has folded."""
-        s = _corners(x, self.guard, gradient=False) / self.guard_rest
+        s = self._ratios(x)
         if (s <= 0).any():
             return None
         active = (s < GUARD).any(axis=1)
         wedges = self.guard[active]
         if not len(wedges):
             return 0.0, wedges, np.zeros((0, 6, 6, 3)), np.zeros((0, 6)), np.zeros((0, 6))
-        _j, g_j = _corners(x, wedges)
+        g_j = _corners(x, wedges)[1] if derivatives else None
         s, rest = s[active], self.guard_rest[active]
         on = s < GUARD
         q, log = s - GUARD, np.log(np.minimum(s, GUARD) / GUARD)
         mu = self.guard_mu
         energy = mu * float(np.sum(np.where(on, -q * q * log, 0.0)))
+        if not derivatives:
+            return energy, wedges, None, None, None
         first = np.where(on, -mu * (2 * q * log + q * q / s), 0.0) / rest
         second = np.where(on, mu * (-2 * log - 4 * q / s + q * q / s ** 2), 0.0) / rest ** 2
         return energy, wedges, g_j, first, second
+
+    def _ratios(self, x):
+        """(G, 6) the guarded corners' Jacobians over their rest's (1 where unguarded)."""
+        s = _corners(x, self.guard, gradient=False) / self.guard_rest
+        s[self.unguarded] = 1.0
+        return s
 
     def energy(self, x: np.ndarray, a: np.ndarray, load: np.ndarray | None = None,
                gradient: bool = False, inertia=None, guarded: bool = True):
@@ -399,12 +419,15 @@ class Simulation:
         ``gradient``, also dE/dx (3N, 3) (zero on fixed nodes) and the skull contacts.
         ``inertia`` (h, x_n, y): the implicit-Euler terms."""
         d, length, u, tension, _kt, energy = self._springs(x)
-        vol, g = wedge_volumes(x, self.ms.wedges, gradient=True)
+        if gradient:
+            vol, g = wedge_volumes(x, self.ms.wedges, gradient=True)
+        else:  # the line search's trials: the energy alone
+            vol = wedge_volumes(x, self.ms.wedges)
         dv = vol - self.ms.rest_volume
         energy += 0.5 * float(np.sum(self.kv * dv * dv))
         e_m, g_m, _h = self.muscles.energy_gradient(x, a)
         energy += e_m
-        guard = self._guard(x) if guarded else (0.0, ())
+        guard = self._guard(x, gradient) if guarded else (0.0, ())
         if guard is None:
             return (np.inf, None, None) if gradient else np.inf
         energy += guard[0]
@@ -708,13 +731,13 @@ class Simulation:
         if longest > reach:
             step *= reach / longest
             slope *= reach / longest
-        s_now = _corners(x, self.guard, gradient=False) / self.guard_rest
+        s_now = self._ratios(x)
         t = 1.0
         for _ls in range(LINE_SEARCH):
             trial_x = x + t * step
             # fraction to the boundary (as interior-point methods do): no corner loses
             # more than 3/4 of its Jacobian in one step, so none jumps past the guard
-            s_new = _corners(trial_x, self.guard, gradient=False) / self.guard_rest
+            s_new = self._ratios(trial_x)
             if (s_new < FRACTION * s_now).any():
                 t *= 0.5
                 continue
