@@ -1,5 +1,5 @@
 """Bone segments: the soft-tissue prediction of a chin advanced 6 mm, against one sparse
-factorisation of the same model's Hessian, measured in the same run.
+direct solve (factorise and solve) of the same model's Hessian, measured in the same run.
 
     .venv/bin/python bench/bench_segments.py [--face 800]
 
@@ -8,7 +8,7 @@ its skull ellipsoid, as bench_simulation.py. The segment: the face's vertices wi
 20 mm of its lowest point across and 25 mm above it (a chin). Timed: the prediction
 cold (the model built), warm (the model kept), a rigid move of all the bone (10 degrees
 and 5 mm: the exact answer is the rigidly moved rest, so it is checked too). Each time
-is the best of three runs.
+is the best of three runs; the last column is each time over the peer's.
 """
 
 import argparse
@@ -44,7 +44,9 @@ def main():
     advance = seg.Rigid(np.eye(3), forward * 6 * MM)
     print(f"tissue: {ms.n:,} face vertices, {len(ms.positions):,} nodes ({sim.dofs:,} DOFs); "
           f"chin segment {len(chin.vertices)} vertices")
-    t_factor = best_of(lambda: sim.factorise(sim.x0, np.zeros(0)))
+    rhs = np.random.default_rng(0).normal(size=sim.dofs)
+    # the peer: a sparse direct solve of the model's rest Hessian (factorise, then solve)
+    t_factor = best_of(lambda: sim.factorise(sim.x0, np.zeros(0)).solve(rhs))
     last = {}
 
     def cold():
@@ -64,7 +66,7 @@ def main():
     t_rigid = best_of(lambda: last.__setitem__("rigid", seg.predict(sim, [everything], [turn])))
     err = np.linalg.norm(last["rigid"].skin - turn.apply(o), axis=1).max()
     print(f"  rigid 10 deg + 5 mm: off rigid {err / MM:.2g} mm")
-    print(f"  peer: one sparse factorisation      {t_factor * 1000:8.1f} ms  1.00")
+    print(f"  peer: one sparse direct solve       {t_factor * 1000:8.1f} ms  1.00")
     for label, t in (("prediction, cold (model built)", t_cold),
                      ("prediction, warm (model kept)", t_warm),
                      ("rigid move of all the bone", t_rigid)):

@@ -166,10 +166,12 @@ def test_mediapipe_jaw_opens_about_the_condyles(mediapipe):
           f"{upper:.1f} mm, flips {p.flips}")
     assert p.converged and p.flips == 0 and p.inverted == 0
     assert -d[mp.LABRALE_INFERIUS, 2] >= 5.0 and gap >= 5 * MM
-    # measured: lower lip down 14.5 mm, the lips part 12.3 mm; the upper lip goes 4.8 mm
-    # (back 4.4, down 2.0; the issue asks for 2 mm: see docs/surgery.md)
+    # measured: lower lip down 15.4 mm, the lips part 13.8 mm; the upper lip goes 2.4 mm
+    # (back 1.0, down 2.2: its sliding fascia keeps off the upper teeth, the cheeks ride
+    # on the mandible from 10 mm below the corners; it went 4.8 mm, back 4.4, before. The
+    # issue asks for 2 mm: see docs/surgery.md)
     np.testing.assert_allclose([-d[mp.LABRALE_INFERIUS, 2], gap / MM, upper],
-                               [14.5, 12.3, 4.8], atol=0.3)
+                               [15.40, 13.81, 2.40], atol=0.3)
 
 
 def test_a_bake_follows_keyframed_segments_and_settles():

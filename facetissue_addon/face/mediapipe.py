@@ -107,6 +107,17 @@ def mouth_slit(triangles: np.ndarray) -> np.ndarray:
     only_lower = (lower & ~upper).any(axis=1)
     return (upper | lower).all(axis=1) & only_upper & only_lower
 
+def above_slit(outer: np.ndarray) -> np.ndarray:
+    """(N,) bool: the face's vertices above the lips' slit (the middle of the lips'
+    inner contours, z up) between the mouth's corners: the upper lip and above."""
+    outer = np.asarray(outer, np.float64)
+    slit = 0.5 * (outer[list(UPPER_LIP_INNER)] + outer[list(LOWER_LIP_INNER)])
+    order = np.argsort(slit[:, 0])
+    slit_z = np.interp(outer[:, 0], slit[order, 0], slit[order, 2])
+    inside = (outer[:, 0] > slit[:, 0].min()) & (outer[:, 0] < slit[:, 0].max())
+    return inside & (outer[:, 2] > slit_z)
+
+
 # The lids facing each other across each eye, (upper, lower): the patient's right eye
 # (160 over 144 ... as MediaPipe's FACEMESH_RIGHT_EYE), then the left. The canonical
 # mesh closes the eyes with triangles; the pairs keep the lids apart where an eye is

@@ -29,6 +29,9 @@ MANDIBLE, CHIN = "Mandible", "Chin"
 # increments of a large move: at most this rotation (radians) or translation (m) each
 MAX_TURN, MAX_SHIFT = np.radians(4.0), 3e-3
 MAX_INCREMENTS = 64
+# the cheeks ride on the mandible this far below the mouth's corners (m): above, they
+# lie over the teeth's crowns and are tied to the bone only at the vestibule's fold
+CHEEK_MARGIN = 10e-3
 # the soft-tissue points the prediction reports (MediaPipe's landmarks)
 REPORT_POINTS = {"soft pogonion": mediapipe.SOFT_POGONION,
                  "labrale superius": mediapipe.LABRALE_SUPERIUS,
@@ -290,7 +293,7 @@ def predict(sim: Simulation, segments, transforms, activations=None,
         # the step's own motion of each segment carries its nodes to the start
         rigid = carried(x, n, vertex_labels, [relative(b, c) for b, c in zip(before, now)])
         pose(sim, vertex_labels, now)
-        start = _start(sim, x, rigid, a, lu)
+        start = _start(sim, x, rigid, a, lu, vertex_labels)
         if start is None:
             start = x.copy()  # every start folds a prism: from where the tissue is
             start[ms.fixed] = sim.anchor[ms.fixed]
@@ -329,13 +332,14 @@ def predict(sim: Simulation, segments, transforms, activations=None,
     return result
 
 
-def _start(sim: Simulation, x, rigid, a, lu):
+def _start(sim: Simulation, x, rigid, a, lu, vertex_labels):
     """Newton's start for an increment (the bone already posed): of the segments' nodes
     carried rigidly (exact when all the bone moves as one) and the tissue's linear
     response to the bone's move (smooth across a segment's edge, where the rigid carry
     shears the prisms), the one of lower energy; None when both fold a prism."""
     best, lowest = None, np.inf
-    for trial in (rigid, sim.follow(x, a, sim.anchor, lu)):
+    one = bool((vertex_labels == vertex_labels[0]).all())  # all the bone as one: exact
+    for trial in (rigid,) if one else (rigid, sim.follow(x, a, sim.anchor, lu)):
         trial = trial.copy()
         trial[sim.ms.fixed] = sim.anchor[sim.ms.fixed]
         e = sim.energy(trial, a)
@@ -355,8 +359,8 @@ def suggest(outer: np.ndarray, inner: np.ndarray, triangles) -> list[Segment]:
     """Mandible and Chin for a face of MediaPipe's topology (z up, x across):
 
     - Mandible: the face below the lips' slit between the mouth's corners and below the
-      corners' height outside them (the lower lip, chin and jaw line, the cheeks below
-      the occlusal plane), its pivot between the condyles: the
+      corners' height outside them (the lower lip, chin and jaw line, the cheeks from
+      ``CHEEK_MARGIN`` below the occlusal plane), its pivot between the condyles: the
       midpoint of the bone under the face's outermost contour points (234, 454, just
       in front of the ears), turning about the axis across (x);
     - Chin (genioplasty): below the mentolabial sulcus (sm, 18), between the mental
@@ -379,7 +383,7 @@ def suggest(outer: np.ndarray, inner: np.ndarray, triangles) -> list[Segment]:
     order = np.argsort(slit[:, 0])
     slit_z = np.interp(outer[:, 0], slit[order, 0], slit[order, 2])
     inside = (outer[:, 0] > slit[:, 0].min()) & (outer[:, 0] < slit[:, 0].max())
-    below = np.where(inside, outer[:, 2] < slit_z, outer[:, 2] < corner_z - 1e-3)
+    below = np.where(inside, outer[:, 2] < slit_z, outer[:, 2] < corner_z - CHEEK_MARGIN)
     below[upper] = False
     below[np.setdiff1d(lower, upper)] = True  # without the corners
     mandible = np.flatnonzero(below)
