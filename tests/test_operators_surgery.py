@@ -139,8 +139,12 @@ def test_the_chin_advanced_and_the_jaw_opened(bpy_scene, skull_scene):
     print(f"jawOpen: lower lip down {-m[LABRALE_INFERIUS, 2]:.1f} mm, lips part "
           f"{gap / MM:.1f} mm, upper lip {np.linalg.norm(m[LABRALE_SUPERIUS]):.1f} mm")
     assert -m[LABRALE_INFERIUS, 2] >= 5.0 and gap >= 5 * MM
-    # measured: lower lip down 15.0 mm, the lips part 13.6 mm, the upper lip 4.8 mm
-    np.testing.assert_allclose([-m[LABRALE_INFERIUS, 2], gap / MM], [15.0, 13.6], atol=0.4)
+    # measured: lower lip down 15.8 mm, the lips part 14.8 mm, the upper lip 1.8 mm (15.0,
+    # 13.6 and 4.8 mm before the upper lip's sliding fascia kept off the teeth)
+    upper = np.linalg.norm(m[LABRALE_SUPERIUS])
+    assert upper < 2.0
+    np.testing.assert_allclose([-m[LABRALE_INFERIUS, 2], gap / MM, upper], [15.78, 14.76, 1.79],
+                               atol=0.3)
     assert "0 triangles flipped" in s.surgery_report
 
 
