@@ -196,6 +196,9 @@ def pose(sim: Simulation, vertex_labels: np.ndarray, transforms) -> None:
     sim.unguarded[torn, 3:] = True
     if sim.nearest is None:
         return
+    # the upper lip keeps off the teeth under a moved bone (Simulation.allowed_posed)
+    sim.allowed = sim.allowed_posed if (np.asarray(vertex_labels) >= 0).any() \
+        else sim.allowed_rest
     q, nrm, shape = (a.copy() for a in sim.skull_rest)
     free_labels = vertex_labels[sim.free % n]
     for k, t in enumerate(transforms):

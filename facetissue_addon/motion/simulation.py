@@ -364,17 +364,20 @@ class Simulation:
         self.skull_rest = (q.copy(), nrm.copy(), self.skull_shape.copy())
         phi, _g = self._distance(self.x0)
         self.allowed = np.minimum(phi, 0.0)  # at rest, no node is pushed
+        self.allowed_rest = self.allowed
+        # under a moved bone (``segments.pose``): the upper lip's sliding fascia glides
+        # over the upper teeth at its rest distance, the layer beneath it (no springs:
+        # the lip's deep half and its mucosa) does not sink, so the lip does not fall
+        # back as the jaw opens
+        self.allowed_posed = self.allowed.copy()
         faces = self.ms.face_triangles if self.ms.face_triangles is not None \
             else self.ms.triangles
         if self.ms.sliding is not None and mediapipe.is_mediapipe(self.n, faces):
-            # the upper lip's sliding fascia glides over the upper teeth at its rest
-            # distance: the layer beneath it (no springs: the lip's deep half and its
-            # mucosa) does not sink, so the lip does not fall back as the jaw opens
             upper = self.ms.sliding & mediapipe.above_slit(self.x0[:self.n])
             k = self.free - self.n
             on = (k >= 0) & (k < self.n)
             on[on] = upper[k[on]]
-            self.allowed[on] = phi[on]
+            self.allowed_posed[on] = phi[on]
 
     def _distance(self, x):
         """The free nodes' signed distances to their piece of exo-surface and gradients."""
