@@ -693,9 +693,9 @@ class Simulation:
             tol = min(0.1, np.sqrt(solve.residual / scale))
             p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach)
             solve.linear_iterations += k
-            t, step = 0.0, None
+            t, step, there = 0.0, None, None
             if status != "limit":
-                t, step = self._line_search(x, p, gf, energy, a, load, inertia, reach)
+                t, step, there = self._line_search(x, p, gf, energy, a, load, inertia, reach)
             if t == 0.0 or k > CG_LIMIT // 2:
                 # far from the factorised Hessian (large strains, the skull, a prism near
                 # folding): factorise its positive part here, step with it, and keep it
@@ -703,7 +703,8 @@ class Simulation:
                 lu = solve.preconditioner = self.factorise(x, a, contact, inertia_diag)
                 if t == 0.0:
                     p = lu.solve(-gf)
-                    t, step = self._line_search(x, p, gf, energy, a, load, inertia, reach)
+                    t, step, there = self._line_search(x, p, gf, energy, a, load, inertia,
+                                                       reach)
             solve.iterations = it + 1
             solve.history.append((solve.residual, t, k, 0 if contact is None else len(contact[0]),
                                   status, reach))
@@ -713,7 +714,9 @@ class Simulation:
                 reach /= 8.0  # a shorter step, in the same directions next time
                 continue
             x += t * step
-            energy, grad, contact = self.energy(x, a, load, True, inertia)
+            # the line search's full step came with its gradient
+            energy, grad, contact = there if there is not None else self.energy(
+                x, a, load, True, inertia)
             moved = t * float(np.abs(step).max())
             reach = min(max(2.0 * moved, reach), REACH_MAX) if t == 1.0 else max(
                 moved, REACH_START / 4)
@@ -734,11 +737,12 @@ class Simulation:
     def _line_search(self, x, p, gf, energy, a, load, inertia, reach):
         """Backtracking (Armijo) along the step ``p`` on the free DOFs, capped to a
         largest nodal move of ``reach`` (a trust region: the linear response to a
-        muscle's pull can overshoot far into the skull and the guard). (t, full step);
-        t = 0 when no decrease was found."""
+        muscle's pull can overshoot far into the skull and the guard). (t, full step,
+        the energy, gradient and contacts there when t = 1, else None); t = 0 when no
+        decrease was found."""
         slope = float(gf @ p)
         if not slope < 0:
-            return 0.0, None
+            return 0.0, None, None
         step = np.zeros_like(x)
         step[self.free] = p.reshape(-1, 3)
         longest = float(np.abs(step).max())
@@ -755,11 +759,14 @@ class Simulation:
             if (s_new < FRACTION * s_now).any():
                 t *= 0.5
                 continue
-            trial = self.energy(trial_x, a, load, False, inertia)
+            # the full step is taken most often: its gradient too, for the next step
+            there = self.energy(trial_x, a, load, True, inertia) if t == 1.0 else None
+            trial = there[0] if there is not None else self.energy(trial_x, a, load, False,
+                                                                   inertia)
             if trial <= energy + 1e-4 * t * slope:
-                return t, step
+                return t, step, there
             t *= 0.5
-        return 0.0, None
+        return 0.0, None, None
 
     def _force_scale(self, a, load):
         f = float(np.sum(a * np.array([m.force for m in self.muscles.muscles]))) \
