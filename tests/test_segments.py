@@ -245,7 +245,7 @@ def test_mediapipe_lip_does_not_pass_through_lip(mediapipe):
         sim.lip_pairs = pairs
     print(f"jaw closed 4 deg: the lips' smallest gap {held:.2f} mm with contact, {free:.2f} "
           "without")
-    assert held > 0.3 and free < 0.0  # measured 0.54 and -0.09 mm
+    assert held > 0.3 and free < 0.0  # measured 0.53 and -0.19 mm (0.54, -0.09 before)
 
 
 def test_lip_contact_force_and_stiffness_are_its_energys_derivatives():
