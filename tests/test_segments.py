@@ -166,10 +166,12 @@ def test_mediapipe_jaw_opens_about_the_condyles(mediapipe):
           f"{upper:.1f} mm, flips {p.flips}")
     assert p.converged and p.flips == 0 and p.inverted == 0
     assert -d[mp.LABRALE_INFERIUS, 2] >= 5.0 and gap >= 5 * MM
-    # measured: lower lip down 14.5 mm, the lips part 12.3 mm; the upper lip goes 4.8 mm
-    # (back 4.4, down 2.0; the issue asks for 2 mm: see docs/surgery.md)
+    # measured: lower lip down 15.4 mm, the lips part 13.8 mm; the upper lip goes 2.4 mm
+    # (back 1.0, down 2.2: its sliding fascia keeps off the upper teeth, the cheeks ride
+    # on the mandible from 10 mm below the corners; it went 4.8 mm, back 4.4, before. The
+    # issue asks for 2 mm: see docs/surgery.md)
     np.testing.assert_allclose([-d[mp.LABRALE_INFERIUS, 2], gap / MM, upper],
-                               [14.5, 12.3, 4.8], atol=0.3)
+                               [15.40, 13.81, 2.40], atol=0.3)
 
 
 def test_a_bake_follows_keyframed_segments_and_settles():
@@ -243,7 +245,7 @@ def test_mediapipe_lip_does_not_pass_through_lip(mediapipe):
         sim.lip_pairs = pairs
     print(f"jaw closed 4 deg: the lips' smallest gap {held:.2f} mm with contact, {free:.2f} "
           "without")
-    assert held > 0.3 and free < 0.0  # measured 0.54 and -0.09 mm
+    assert held > 0.3 and free < 0.0  # measured 0.53 and -0.19 mm (0.54, -0.09 before)
 
 
 def test_lip_contact_force_and_stiffness_are_its_energys_derivatives():

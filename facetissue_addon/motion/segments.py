@@ -29,6 +29,9 @@ MANDIBLE, CHIN = "Mandible", "Chin"
 # increments of a large move: at most this rotation (radians) or translation (m) each
 MAX_TURN, MAX_SHIFT = np.radians(4.0), 3e-3
 MAX_INCREMENTS = 64
+# the cheeks ride on the mandible this far below the mouth's corners (m): above, they
+# lie over the teeth's crowns and are tied to the bone only at the vestibule's fold
+CHEEK_MARGIN = 10e-3
 # the soft-tissue points the prediction reports (MediaPipe's landmarks)
 REPORT_POINTS = {"soft pogonion": mediapipe.SOFT_POGONION,
                  "labrale superius": mediapipe.LABRALE_SUPERIUS,
@@ -184,8 +187,18 @@ def pose(sim: Simulation, vertex_labels: np.ndarray, transforms) -> None:
             normal[upper == k] = normal[upper == k] @ t.rotation.T
         sim.lip_normal = normal
     _pose_muscles(sim, vertex_labels, transforms)
+    # a bone triangle across a cut (its bone nodes on different pieces) is torn, no bone:
+    # the guard keeps the tissue above it no more (its lower triangle's corners)
+    lower = sim.guard[:, :3]
+    lab = np.asarray(vertex_labels)[lower % n]
+    torn = (lower >= 2 * n).all(axis=1) & (lab != lab[:, :1]).any(axis=1)
+    sim.unguarded = np.zeros(sim.guard.shape, bool)
+    sim.unguarded[torn, 3:] = True
     if sim.nearest is None:
         return
+    # the upper lip keeps off the teeth under a moved bone (Simulation.allowed_posed)
+    sim.allowed = sim.allowed_posed if (np.asarray(vertex_labels) >= 0).any() \
+        else sim.allowed_rest
     q, nrm, shape = (a.copy() for a in sim.skull_rest)
     free_labels = vertex_labels[sim.free % n]
     for k, t in enumerate(transforms):
@@ -271,6 +284,7 @@ def predict(sim: Simulation, segments, transforms, activations=None,
     a = activation_vector(sim.muscles.muscles, activations)
     steps = increments or increments_for(transforms)
     force = bone_force(sim, transforms)
+    lu = sim._factor(None, sim.x0, np.zeros_like(a), None, None)  # minimise's, at rest
     x = sim.x0.copy()
     before = [Rigid() for _ in transforms]
     unconverged = []
@@ -280,10 +294,11 @@ def predict(sim: Simulation, segments, transforms, activations=None,
         s = min(done + ds, 1.0)
         now = [t.part(s) for t in transforms]
         # the step's own motion of each segment carries its nodes to the start
-        start = carried(x, n, vertex_labels, [relative(b, c) for b, c in zip(before, now)])
+        rigid = carried(x, n, vertex_labels, [relative(b, c) for b, c in zip(before, now)])
         pose(sim, vertex_labels, now)
-        if not np.isfinite(sim.energy(start, a)):
-            start = x.copy()  # the carried start folds a prism: from where the tissue is
+        start = _start(sim, x, rigid, a, lu, vertex_labels)
+        if start is None:
+            start = x.copy()  # every start folds a prism: from where the tissue is
             start[ms.fixed] = sim.anchor[ms.fixed]
             if not np.isfinite(sim.energy(start, a)):
                 if ds <= 1.0 / (4 * MAX_INCREMENTS):
@@ -294,18 +309,22 @@ def predict(sim: Simulation, segments, transforms, activations=None,
                 ds *= 0.5  # a shorter increment: the tissue follows closer behind
                 continue
         solve = sim.minimise(start, a, None, None, max_iterations, key=None,
-                             force_scale=force)
+                             force_scale=force, preconditioner=lu)
+        # the last factorisation made on the way is the nearest to the next increment
+        if solve.preconditioner is not None:
+            lu = solve.preconditioner
         taken += 1
         if not solve.converged:
             unconverged.append(round(s, 4))
         x, before, done = solve.positions, now, s
+        ds = min(2.0 * ds, 1.0 / steps)  # past what folded, longer increments again
     rest_skin = sim.x0[:n]
     skin = solve.skin
     flips = int(flipped_triangles(rest_skin, skin, ms.triangles, vertex_labels,
                                   transforms).sum())
     result = Prediction(solve, skin, np.linalg.norm(skin - rest_skin, axis=1), taken,
                         not unconverged, solve.residual, unconverged,
-                        int(inverted_prisms(ms, solve.positions).sum()), flips)
+                        int(inverted_prisms(ms, solve.positions, sim.unguarded).sum()), flips)
     if mediapipe.is_mediapipe(n, ms.face_triangles if ms.face_triangles is not None
                               else ms.triangles):
         bone = np.linalg.norm(sim.anchor[2 * n:] - sim.x0[2 * n:], axis=1)
@@ -314,6 +333,22 @@ def predict(sim: Simulation, segments, transforms, activations=None,
             result.report[label] = (d, b, d / b if b > 1e-9 else None)
     reset(sim)  # the model (cached by the operators) back at rest
     return result
+
+
+def _start(sim: Simulation, x, rigid, a, lu, vertex_labels):
+    """Newton's start for an increment (the bone already posed): of the segments' nodes
+    carried rigidly (exact when all the bone moves as one) and the tissue's linear
+    response to the bone's move (smooth across a segment's edge, where the rigid carry
+    shears the prisms), the one of lower energy; None when both fold a prism."""
+    best, lowest = None, np.inf
+    one = bool((vertex_labels == vertex_labels[0]).all())  # all the bone as one: exact
+    for trial in (rigid,) if one else (rigid, sim.follow(x, a, sim.anchor, lu)):
+        trial = trial.copy()
+        trial[sim.ms.fixed] = sim.anchor[sim.ms.fixed]
+        e = sim.energy(trial, a)
+        if e < lowest:
+            best, lowest = trial, e
+    return best
 
 
 def reset(sim: Simulation) -> None:
@@ -327,8 +362,8 @@ def suggest(outer: np.ndarray, inner: np.ndarray, triangles) -> list[Segment]:
     """Mandible and Chin for a face of MediaPipe's topology (z up, x across):
 
     - Mandible: the face below the lips' slit between the mouth's corners and below the
-      corners' height outside them (the lower lip, chin and jaw line, the cheeks below
-      the occlusal plane), its pivot between the condyles: the
+      corners' height outside them (the lower lip, chin and jaw line, the cheeks from
+      ``CHEEK_MARGIN`` below the occlusal plane), its pivot between the condyles: the
       midpoint of the bone under the face's outermost contour points (234, 454, just
       in front of the ears), turning about the axis across (x);
     - Chin (genioplasty): below the mentolabial sulcus (sm, 18), between the mental
@@ -351,7 +386,7 @@ def suggest(outer: np.ndarray, inner: np.ndarray, triangles) -> list[Segment]:
     order = np.argsort(slit[:, 0])
     slit_z = np.interp(outer[:, 0], slit[order, 0], slit[order, 2])
     inside = (outer[:, 0] > slit[:, 0].min()) & (outer[:, 0] < slit[:, 0].max())
-    below = np.where(inside, outer[:, 2] < slit_z, outer[:, 2] < corner_z - 1e-3)
+    below = np.where(inside, outer[:, 2] < slit_z, outer[:, 2] < corner_z - CHEEK_MARGIN)
     below[upper] = False
     below[np.setdiff1d(lower, upper)] = True  # without the corners
     mandible = np.flatnonzero(below)

@@ -127,13 +127,22 @@ def checked_wedges(ms: MassSpring) -> tuple[np.ndarray, np.ndarray]:
     return wedges, np.concatenate([ms.wedge_prism, np.flatnonzero(whole)])
 
 
-def inverted_prisms(ms: MassSpring, positions: np.ndarray) -> np.ndarray:
+def inverted_prisms(ms: MassSpring, positions: np.ndarray,
+                    unguarded: np.ndarray | None = None) -> np.ndarray:
     """(F,) bool: prisms of the model inverted at ``positions``: a corner Jacobian of the
     whole prism or of one of its layers <= 0, or a layer's volume <= 0 (for a sliding
-    prism, its dermal-fatty layer: its fascia slides over the bone)."""
+    prism, its dermal-fatty layer: its fascia slides over the bone). ``unguarded``
+    (``Simulation.unguarded``): corners on a bone triangle torn by a cut, not counted
+    (nor the volume of a layer on one)."""
     wedges, prism = checked_wedges(ms)
-    bad = (_corners(positions, wedges, gradient=False) <= 0).any(axis=1)
-    bad[:len(ms.wedges)] |= wedge_volumes(positions, ms.wedges) <= 0
+    j = _corners(positions, wedges, gradient=False)
+    if unguarded is not None:
+        j[unguarded] = 1.0
+    bad = (j <= 0).any(axis=1)
+    volume_bad = wedge_volumes(positions, ms.wedges) <= 0
+    if unguarded is not None:
+        volume_bad &= ~unguarded[:len(ms.wedges)].any(axis=1)
+    bad[:len(ms.wedges)] |= volume_bad
     return np.bincount(prism, bad, len(ms.triangles)) > 0
 
 
@@ -219,6 +228,9 @@ class Simulation:
         self.muscles = MuscleForces.of(ms, muscles, nearest)
         self.guard = checked_wedges(ms)[0]
         self.guard_rest = _corners(x0, self.guard, gradient=False)
+        # (G, 6) corners the guard leaves alone: those on a bone triangle torn by a cut
+        # between bone segments (``segments.pose``), which is no bone
+        self.unguarded = np.zeros(self.guard.shape, bool)
         self.guard_mu = ms.volume_constant * 0.25 * float(np.median(np.abs(ms.rest_volume)))
         self.mass = ms.masses
         self.damping = ms.damping
@@ -352,6 +364,20 @@ class Simulation:
         self.skull_rest = (q.copy(), nrm.copy(), self.skull_shape.copy())
         phi, _g = self._distance(self.x0)
         self.allowed = np.minimum(phi, 0.0)  # at rest, no node is pushed
+        self.allowed_rest = self.allowed
+        # under a moved bone (``segments.pose``): the upper lip's sliding fascia glides
+        # over the upper teeth at its rest distance, the layer beneath it (no springs:
+        # the lip's deep half and its mucosa) does not sink, so the lip does not fall
+        # back as the jaw opens
+        self.allowed_posed = self.allowed.copy()
+        faces = self.ms.face_triangles if self.ms.face_triangles is not None \
+            else self.ms.triangles
+        if self.ms.sliding is not None and mediapipe.is_mediapipe(self.n, faces):
+            upper = self.ms.sliding & mediapipe.above_slit(self.x0[:self.n])
+            k = self.free - self.n
+            on = (k >= 0) & (k < self.n)
+            on[on] = upper[k[on]]
+            self.allowed_posed[on] = phi[on]
 
     def _distance(self, x):
         """The free nodes' signed distances to their piece of exo-surface and gradients."""
@@ -373,25 +399,33 @@ class Simulation:
         where = np.flatnonzero(inside)
         return self.free[where], depth[where], grad[where], where
 
-    def _guard(self, x):
+    def _guard(self, x, derivatives: bool = True):
         """The folding guard: (energy, active wedges (A, 6), their corner gradients
         (A, 6, 6, 3), dE/dJ (A, 6), d2E/dJ2 (A, 6)); None once a corner has folded."""
-        s = _corners(x, self.guard, gradient=False) / self.guard_rest
+        s = self._ratios(x)
         if (s <= 0).any():
             return None
         active = (s < GUARD).any(axis=1)
         wedges = self.guard[active]
         if not len(wedges):
             return 0.0, wedges, np.zeros((0, 6, 6, 3)), np.zeros((0, 6)), np.zeros((0, 6))
-        _j, g_j = _corners(x, wedges)
+        g_j = _corners(x, wedges)[1] if derivatives else None
         s, rest = s[active], self.guard_rest[active]
         on = s < GUARD
         q, log = s - GUARD, np.log(np.minimum(s, GUARD) / GUARD)
         mu = self.guard_mu
         energy = mu * float(np.sum(np.where(on, -q * q * log, 0.0)))
+        if not derivatives:
+            return energy, wedges, None, None, None
         first = np.where(on, -mu * (2 * q * log + q * q / s), 0.0) / rest
         second = np.where(on, mu * (-2 * log - 4 * q / s + q * q / s ** 2), 0.0) / rest ** 2
         return energy, wedges, g_j, first, second
+
+    def _ratios(self, x):
+        """(G, 6) the guarded corners' Jacobians over their rest's (1 where unguarded)."""
+        s = _corners(x, self.guard, gradient=False) / self.guard_rest
+        s[self.unguarded] = 1.0
+        return s
 
     def energy(self, x: np.ndarray, a: np.ndarray, load: np.ndarray | None = None,
                gradient: bool = False, inertia=None, guarded: bool = True):
@@ -399,12 +433,15 @@ class Simulation:
         ``gradient``, also dE/dx (3N, 3) (zero on fixed nodes) and the skull contacts.
         ``inertia`` (h, x_n, y): the implicit-Euler terms."""
         d, length, u, tension, _kt, energy = self._springs(x)
-        vol, g = wedge_volumes(x, self.ms.wedges, gradient=True)
+        if gradient:
+            vol, g = wedge_volumes(x, self.ms.wedges, gradient=True)
+        else:  # the line search's trials: the energy alone
+            vol = wedge_volumes(x, self.ms.wedges)
         dv = vol - self.ms.rest_volume
         energy += 0.5 * float(np.sum(self.kv * dv * dv))
         e_m, g_m, _h = self.muscles.energy_gradient(x, a)
         energy += e_m
-        guard = self._guard(x) if guarded else (0.0, ())
+        guard = self._guard(x, gradient) if guarded else (0.0, ())
         if guard is None:
             return (np.inf, None, None) if gradient else np.inf
         energy += guard[0]
@@ -495,8 +532,12 @@ class Simulation:
         if lips is not None:
             lp, ln, lk = self.lip_pairs[lips[0]], self.lip_normal[lips[0]], self.lip_k[lips[0]]
 
-        def matvec(v):
+        def matvec(v, moved=None):
+            """H v on the free DOFs; with ``moved`` (3N, 3), the fixed nodes' moves too
+            (their coupling into the free nodes)."""
             full = np.zeros((m, 3))
+            if moved is not None:
+                full[fixed] = moved[fixed]
             full[free] = v.reshape(-1, 3)
             dv = np.asarray(ct @ full)
             hd = radial[:, None] * u * np.einsum("ij,ij->i", u, dv)[:, None] + geo[:, None] * dv
@@ -522,6 +563,26 @@ class Simulation:
             return (out[free] + np.einsum("kij,kj->ki", blocks, v.reshape(-1, 3))).ravel()
 
         return matvec
+
+    def follow(self, x: np.ndarray, a: np.ndarray, target: np.ndarray, lu,
+               tolerance: float = 1e-2) -> np.ndarray:
+        """``x`` with its fixed nodes moved to ``target``'s and its free nodes by their
+        linear response (H_ff dx_f = -H_fb dx_b, by conjugate gradients preconditioned
+        with ``lu``): a start for Newton that spreads a bone's move over the tissue, where
+        carrying nodes rigidly shears the prisms at a segment's edge."""
+        fixed = self.ms.fixed
+        moved = np.zeros_like(x)
+        moved[fixed] = target[fixed] - x[fixed]
+        out = x.copy()
+        out[fixed] = target[fixed]
+        if not np.any(moved):
+            return out
+        matvec = self._operator(x, a, self._skull(x), None)
+        rhs = -matvec(np.zeros(self.dofs), moved)
+        reach = 2.0 * float(np.abs(moved).max())  # at negative curvature, no further
+        p, _k, _status = _pcg(matvec, lu.solve, rhs, tolerance, CG_LIMIT, reach)
+        out[self.free] += p.reshape(-1, 3)
+        return out
 
     def hessian(self, x: np.ndarray, a: np.ndarray, contact=None,
                 inertia_diag: np.ndarray | None = None) -> sp.csc_matrix:
@@ -589,11 +650,12 @@ class Simulation:
     def minimise(self, x: np.ndarray, a: np.ndarray, load=None, inertia=None,
                  max_iterations: int = 50, key=None, tolerance: float = FORCE_TOLERANCE,
                  step_tolerance: float = STEP_TOLERANCE, keep: bool = False,
-                 force_scale: float = 0.0) -> Solve:
+                 force_scale: float = 0.0, preconditioner=None) -> Solve:
         """Newton's method on the energy from ``x``; ``key`` names the cached factorisation
         (the rest Hessian, with the inertia of a step ``h`` when stepping). ``keep``: a
         factorisation made on the way replaces it (the live preview, whose next call
-        starts near where this one ended)."""
+        starts near where this one ended). ``preconditioner``: a factorisation to start
+        with instead (one made nearer ``x``, as a bone's next increment has)."""
         x = x.copy()
         fixed = self.ms.fixed
         x[fixed] = self.anchor[fixed]
@@ -605,7 +667,8 @@ class Simulation:
         # caller states (a moved bone's pull)
         scale = max(self._force_scale(a, load), force_scale)
         made = self.factorisations
-        lu = self._factor(key, self.x0, np.zeros_like(a), None, inertia_diag)
+        lu = preconditioner if preconditioner is not None else self._factor(
+            key, self.x0, np.zeros_like(a), None, inertia_diag)
         solve = Solve(x, x[:self.n])
         scale = (scale, tolerance, step_tolerance)
         solve = self._newton(solve, x, a, load, inertia, inertia_diag, lu, scale, made,
@@ -630,9 +693,9 @@ class Simulation:
             tol = min(0.1, np.sqrt(solve.residual / scale))
             p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach)
             solve.linear_iterations += k
-            t, step = 0.0, None
+            t, step, there = 0.0, None, None
             if status != "limit":
-                t, step = self._line_search(x, p, gf, energy, a, load, inertia, reach)
+                t, step, there = self._line_search(x, p, gf, energy, a, load, inertia, reach)
             if t == 0.0 or k > CG_LIMIT // 2:
                 # far from the factorised Hessian (large strains, the skull, a prism near
                 # folding): factorise its positive part here, step with it, and keep it
@@ -640,7 +703,8 @@ class Simulation:
                 lu = solve.preconditioner = self.factorise(x, a, contact, inertia_diag)
                 if t == 0.0:
                     p = lu.solve(-gf)
-                    t, step = self._line_search(x, p, gf, energy, a, load, inertia, reach)
+                    t, step, there = self._line_search(x, p, gf, energy, a, load, inertia,
+                                                       reach)
             solve.iterations = it + 1
             solve.history.append((solve.residual, t, k, 0 if contact is None else len(contact[0]),
                                   status, reach))
@@ -650,7 +714,9 @@ class Simulation:
                 reach /= 8.0  # a shorter step, in the same directions next time
                 continue
             x += t * step
-            energy, grad, contact = self.energy(x, a, load, True, inertia)
+            # the line search's full step came with its gradient
+            energy, grad, contact = there if there is not None else self.energy(
+                x, a, load, True, inertia)
             moved = t * float(np.abs(step).max())
             reach = min(max(2.0 * moved, reach), REACH_MAX) if t == 1.0 else max(
                 moved, REACH_START / 4)
@@ -671,32 +737,36 @@ class Simulation:
     def _line_search(self, x, p, gf, energy, a, load, inertia, reach):
         """Backtracking (Armijo) along the step ``p`` on the free DOFs, capped to a
         largest nodal move of ``reach`` (a trust region: the linear response to a
-        muscle's pull can overshoot far into the skull and the guard). (t, full step);
-        t = 0 when no decrease was found."""
+        muscle's pull can overshoot far into the skull and the guard). (t, full step,
+        the energy, gradient and contacts there when t = 1, else None); t = 0 when no
+        decrease was found."""
         slope = float(gf @ p)
         if not slope < 0:
-            return 0.0, None
+            return 0.0, None, None
         step = np.zeros_like(x)
         step[self.free] = p.reshape(-1, 3)
         longest = float(np.abs(step).max())
         if longest > reach:
             step *= reach / longest
             slope *= reach / longest
-        s_now = _corners(x, self.guard, gradient=False) / self.guard_rest
+        s_now = self._ratios(x)
         t = 1.0
         for _ls in range(LINE_SEARCH):
             trial_x = x + t * step
             # fraction to the boundary (as interior-point methods do): no corner loses
             # more than 3/4 of its Jacobian in one step, so none jumps past the guard
-            s_new = _corners(trial_x, self.guard, gradient=False) / self.guard_rest
+            s_new = self._ratios(trial_x)
             if (s_new < FRACTION * s_now).any():
                 t *= 0.5
                 continue
-            trial = self.energy(trial_x, a, load, False, inertia)
+            # the full step is taken most often: its gradient too, for the next step
+            there = self.energy(trial_x, a, load, True, inertia) if t == 1.0 else None
+            trial = there[0] if there is not None else self.energy(trial_x, a, load, False,
+                                                                   inertia)
             if trial <= energy + 1e-4 * t * slope:
-                return t, step
+                return t, step, there
             t *= 0.5
-        return 0.0, None
+        return 0.0, None, None
 
     def _force_scale(self, a, load):
         f = float(np.sum(a * np.array([m.force for m in self.muscles.muscles]))) \
