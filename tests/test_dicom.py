@@ -240,6 +240,7 @@ def test_voxel_size_gives_block_means(classic, small_phantom):
     assert any("7.5 x 7.5 x 8 mm grid as asked" in n for n in vol.notes)
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 def test_four_times_over_memory_reads_coarser_within_it(phantom_dicom, phantom_volume):
     """The full phantom (16.7 M voxels, 33 MB) with a quarter of the memory it needs."""
     need = phantom_volume.hu.nbytes * core.volume.WORKING_SET_FACTOR

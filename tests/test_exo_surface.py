@@ -114,6 +114,7 @@ def test_holes_are_filled_from_their_rims_painted_or_not(map512, phantom):
     assert bi[0] < 0.0002 and bi[1] < 0.0025 and old[0] > 0.005
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 @pytest.mark.data(SKULL_OBJ)
 def test_real_skull_closes_over_orbits_and_nose():
     exo = core.exo_surface

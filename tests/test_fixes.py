@@ -116,9 +116,9 @@ def test_a_fold_of_the_face_is_reported_not_hidden():
 
 @pytest.mark.bpy
 @pytest.mark.parametrize("kind, max_thickness, measured", [
-    # the straight ridge is the diagonal's case along the grid, with more prisms to turn
-    pytest.param("ridge", 0.0, 640, marks=pytest.mark.slow), ("diagonal", 0.03, 824),
-    ("bump", 0.0, 226)])
+    # the bump's case stays in make test; the ridges (more prisms to turn) in test-slow
+    pytest.param("ridge", 0.0, 640, marks=pytest.mark.slow),
+    pytest.param("diagonal", 0.03, 824, marks=pytest.mark.slow), ("bump", 0.0, 226)])
 def test_steep_ridges_are_fixed_without_thinning(kind, max_thickness, measured):
     verts, tris = gaussian_ridge(kind)
     wall = plane_wall(size=0.3, z=-0.01)

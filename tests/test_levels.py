@@ -29,6 +29,7 @@ def phantom_2mm():
     return phantom, run(phantom.volume())
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 def test_auto_levels_on_a_cone_beam_like_scan_match_the_hu_surfaces(phantom_2mm):
     """Undecimated, both meshes sit on the same voxel edges: a vertex's distance to the
     other mesh's nearest vertex is how far the level moved the surface."""

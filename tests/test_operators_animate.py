@@ -106,6 +106,8 @@ def test_expressions_are_plausible_and_proper(bpy_scene, skull_scene):
     assert np.abs(zero.positions - motion_model.cache.simulation.x0).max() < 1e-6
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
+@pytest.mark.real_blender  # Blender's own point cache and glTF exporter
 @needs_data
 def test_a_keyframed_bake_plays_back_from_its_point_cache(bpy_scene, skull_scene, tmp_path):
     bpy = bpy_scene
@@ -166,6 +168,8 @@ def test_live_preview_follows_the_activations(bpy_scene, skull_scene):
     assert "FT Live" not in face.data.shape_keys.key_blocks
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
+@pytest.mark.real_blender  # Blender's own point cache and glTF exporter
 @needs_data
 def test_shape_keys_go_out_through_gltf(bpy_scene, skull_scene, tmp_path):
     bpy = bpy_scene

@@ -178,6 +178,7 @@ def test_damped_energy_never_rises_and_bone_never_moves():
         assert rise <= 1e-9 and energies[-1] < 0.5 * energies[0]
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 def test_exported_time_step_is_stable_for_the_json_integrator():
     """The JSON's semi-implicit Euler with springs and volume at the exported step."""
     ms = build(slab(9, bump=0.001))

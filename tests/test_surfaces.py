@@ -106,6 +106,7 @@ def test_no_surface_at_threshold_says_the_range(phantom_volume):
         core.progress.run(core.ct_import.import_ct("", -500.0, 200.0, volume=phantom_volume))
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 def test_memory_stays_near_the_volume(phantom_volume):
     """Slabs keep the extra memory of one surface within 3x the int16 volume."""
     import tracemalloc
@@ -133,6 +134,7 @@ def test_real_siemens_phantom_surfaces():
     assert enclosed_volume(bone)[0].sum() > 0
 
 
+@pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 def test_couch_touching_the_head_is_not_skin_or_bone():
     """A couch plate pressed against the back of the head: the skin stops at the head."""
     ph = core.phantom.HeadPhantom(spacing=(1.5, 1.2, 1.2), couch_y=(94.0, 104.0))
