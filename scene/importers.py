@@ -146,8 +146,9 @@ def merge_duplicates(obj) -> int:
         return 0
     bm = bmesh.new()
     bm.from_mesh(me)
-    # only what lies at one place: far below any scan's vertex spacing
-    bmesh.ops.remove_doubles(bm, verts=bm.verts, dist=1e-7 * max(un.diagonal(v), 1e-30))
+    # what lies at one place, far below any scan's vertex spacing (2.6 um on a face).
+    # Blender 4.3's remove_doubles misses exact copies below about 1e-7 of the size.
+    bmesh.ops.remove_doubles(bm, verts=bm.verts, dist=1e-5 * max(un.diagonal(v), 1e-30))
     bm.to_mesh(me)
     bm.free()
     me.update()
