@@ -65,3 +65,47 @@ def test_coverage_is_gated_by_distance_and_by_facing():
     got = rf.coverage(face, normals, v, scan_t)
     np.testing.assert_array_equal(got, [1, 0, 0, 0])
     assert got.dtype == np.float32
+
+
+def test_bilinear_reads_rows_by_v_and_columns_by_u():
+    """A 3 x 5 image whose every texel differs: at texel centres the texel itself, half
+    way between two the mean (rows are v, columns u; row 0 is v = 0)."""
+    rf = core.reflectance
+    h, w = 3, 5
+    image = (np.arange(h * w, dtype=float).reshape(h, w, 1) ** 1.5) * np.ones((1, 1, 2))
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    uv = np.stack([(cols.ravel() + 0.5) / w, (rows.ravel() + 0.5) / h], 1)
+    np.testing.assert_allclose(rf.bilinear(image, uv), image.reshape(-1, 2), atol=1e-12)
+    between = rf.bilinear(image, np.array([[2.0 / w, 1.5 / h], [1.5 / w, 1.0 / h]]))
+    np.testing.assert_allclose(between[:, 0], [(image[1, 1, 0] + image[1, 2, 0]) / 2,
+                                               (image[0, 1, 0] + image[1, 1, 0]) / 2])
+
+
+def test_bake_reports_its_progress_from_0_to_1_in_order():
+    rf = core.reflectance
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
+    corners = np.concatenate([uv, np.zeros((2, 3, 1))], axis=2)
+    step = rf.bake(corners, uv, lambda p: np.full((len(p), 3), 0.5), 32, chunk=100)
+    fractions = []
+    try:
+        while True:
+            fractions.append(next(step).fraction)
+    except StopIteration as done:
+        image = done.value
+    # laying out, one per chunk of 100 texels, the fill
+    assert len(fractions) == 2 + -(-1024 // 100) and fractions == sorted(fractions)
+    assert fractions[0] == 0.0 and 0.9 < fractions[-1] <= 1.0
+    np.testing.assert_allclose(image[..., :3], 0.5)
+
+
+def test_coverage_is_the_scan_near_and_facing_the_same_way():
+    """A scan square at z = 0.1 m (facing +z or -z: the winding does not matter); face
+    points 1 mm over it with normals 0, 50 and 70 degrees from its own, and 3 mm over."""
+    rf = core.reflectance
+    scan = np.array([[-0.1, -0.1, 0.1], [0.1, -0.1, 0.1], [0.1, 0.1, 0.1], [-0.1, 0.1, 0.1]])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    points = np.array([[0.01, 0.02, 0.101]] * 3 + [[0.0, 0.0, 0.103]])
+    tilt = np.radians([0.0, 50.0, 70.0, 0.0])
+    normals = np.stack([np.sin(tilt), np.zeros(4), np.cos(tilt)], 1)
+    for t in (tris, tris[:, ::-1]):
+        np.testing.assert_array_equal(rf.coverage(points, normals, scan, t), [1, 1, 0, 0])
