@@ -142,13 +142,20 @@ def merge_duplicates(obj) -> int:
 
     me = obj.data
     v = mesh_vertices(me)
-    if not len(v) or (welded(v) == np.arange(len(v))).all():
+    first = welded(v)
+    copies = np.flatnonzero(first != np.arange(len(v)))
+    if not len(copies):
         return 0
     bm = bmesh.new()
     bm.from_mesh(me)
-    # what lies at one place, far below any scan's vertex spacing (2.6 um on a face).
-    # Blender 4.3's remove_doubles misses exact copies below about 1e-7 of the size.
-    bmesh.ops.remove_doubles(bm, verts=bm.verts, dist=1e-5 * max(un.diagonal(v), 1e-30))
+    bm.verts.ensure_lookup_table()
+    # exact copies only, by their stored coordinates: remove_doubles' distance either
+    # missed most copies (Blender 4.3, at 1e-7 of a GLB's size) or joined the slivers of
+    # a re-meshed scan (at 1e-5); bmesh takes the map only as BMVert pairs
+    verts = bm.verts
+    bmesh.ops.weld_verts(bm, targetmap={verts[i]: verts[j]
+                                        for i, j in zip(copies.tolist(),
+                                                        first[copies].tolist())})
     bm.to_mesh(me)
     bm.free()
     me.update()
