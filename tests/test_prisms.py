@@ -236,3 +236,31 @@ def test_bad_faces_are_refused():
     seed = t.seed_surface(verts, tris)
     with pytest.raises(err, match="no ray from the face"):
         t.thickness_from_rays(seed, t.cast_rays(seed, bvh(far, plane_wall()[1])))
+
+
+def test_reason_codes_are_the_documented_ones():
+    """`ft_reason` as docs/guide-tissue.md gives it to scripts: 0 hit, 1 no hit, 2 back of
+    the wall, 3 too thick, 4 problem vertex, 5 user thickness; +10 when filled."""
+    t = core.prisms
+    assert (t.HIT, t.NO_HIT, t.BACK_FACING, t.TOO_THICK, t.PROBLEM, t.USER, t.FILLED) == \
+        (0, 1, 2, 3, 4, 5, 10)
+
+
+def test_corner_jacobians_of_a_sheared_prism_far_from_the_origin():
+    """Outer triangle (2 x 3 mm legs) at (10, 20, 30) m, inner one 4 mm below and 1 mm
+    aside: every corner is twice the area times the height, 2 * 3 * 4 = 24 mm^3."""
+    a = np.array([10.0, 20.0, 30.0])
+    outer = a + np.array([[0.0, 0.0, 0.0], [0.002, 0.0, 0.0], [0.0, 0.003, 0.0]])
+    inner = outer + np.array([0.001, 0.0, -0.004])
+    j = core.prisms.corner_jacobians(outer, inner, np.array([[0, 1, 2]]))
+    np.testing.assert_allclose(j, np.full((1, 6), 24e-9), rtol=1e-7)
+    flipped = core.prisms.corner_jacobians(outer, outer - (inner - outer), np.array([[0, 1, 2]]))
+    np.testing.assert_allclose(flipped, np.full((1, 6), -24e-9), rtol=1e-7)
+
+
+def test_every_ray_too_thick_is_refused_with_the_cap_and_the_thinnest():
+    face = flat_face(n=5, half=0.01, z=0.012)
+    wall = plane_wall(z=0.0)
+    with pytest.raises(core.errors.FaceTissueError,
+                       match=r"maximum thickness \(5\.0 mm; the thinnest is 12\.0 mm\)"):
+        build(face, wall, max_thickness=0.005)
