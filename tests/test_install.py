@@ -12,18 +12,19 @@ from conftest import IN_REAL_BLENDER, ROOT
 HERE = pathlib.Path(__file__).resolve().parent
 
 
-def _zip() -> pathlib.Path:
+def _zip(folder: pathlib.Path) -> pathlib.Path:
     if IN_REAL_BLENDER:  # blender_session.py built and installed it already
         return pathlib.Path(os.environ["FACETISSUE_ZIP"])
-    subprocess.run([sys.executable, str(ROOT / "tools" / "build.py"), "--platform", "linux-x64"],
-                   check=True, cwd=ROOT)
-    return next((ROOT / "dist").glob("facetissue-*-linux_x64.zip"))
+    # its own folder: CI builds dist/ for the real Blender's session at the same time
+    subprocess.run([sys.executable, str(ROOT / "tools" / "build.py"), "--platform", "linux-x64",
+                    "--output-dir", str(folder)], check=True, cwd=ROOT)
+    return next(folder.glob("facetissue-*-linux_x64.zip"))
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="the test builds and installs the linux zip")
 def test_zip_installs_enables_imports_and_uninstalls(tmp_path):
-    zip_path = _zip()
+    zip_path = _zip(tmp_path / "dist")
     with zipfile.ZipFile(zip_path) as z:
         names = z.namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
