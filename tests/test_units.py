@@ -23,3 +23,17 @@ def test_units_are_told_from_a_head_sized_mesh():
         un.guess_units(np.zeros((4, 3)))
     with pytest.raises(core.errors.FaceTissueError, match="unknown unit"):
         un.unit_scale("FURLONGS")
+
+
+def test_the_head_size_bounds_count_and_the_diagonal_is_the_boxs():
+    un = core.units
+    for size in (0.08, 0.8):  # a face scan's diagonal, a head and shoulders': both in
+        guess = un.guess_units(np.array([[0.0, 0.0, 0.0], [size, 0.0, 0.0]]))
+        assert (guess.unit, guess.certain) == ("METERS", True)
+    # a box far from the origin: its diagonal, not its corner's distance
+    box = np.array([[10.0, -20.0, 30.0], [10.3, -19.6, 30.0], [10.1, -19.9, 30.0]])
+    assert un.diagonal(box) == pytest.approx(0.5, abs=1e-12)
+    unsure = un.guess_units(np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]))
+    assert not unsure.certain
+    assert unsure.text() == ("3 units across: no unit gives a face or head size (8 to 80 cm), "
+                             f"took {un.UNIT_NAMES[unsure.unit]}")
