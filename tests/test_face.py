@@ -112,6 +112,16 @@ def check_fit(face, target, before, label):
     return r
 
 
+def import_skin_scan(bpy, s, folder, fmt="obj", **options):
+    """A synthetic scan of the scene's own CT skin (tests/synthetic_scan.py), written to
+    ``folder`` and imported: the truth is the skin and the scanner's frame."""
+    m = md()
+    path = synthetic_scan.make_scan(ft, m.world_vertices(s.ct_skin),
+                                    m.mesh_triangles(s.ct_skin.data), folder, fmt, **options)
+    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    return path
+
+
 def face_state(face):
     return (*polygons(face.data), md().uv_array(face.data), [vg.name for vg in face.vertex_groups])
 
@@ -195,9 +205,7 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     bpy = bpy_scene
     s = open_blend(bpy, siemens_face)
     m = md()
-    skin_v, skin_f = m.world_vertices(s.ct_skin), m.mesh_triangles(s.ct_skin.data)
-    path = synthetic_scan.make_scan(ft, skin_v, skin_f, tmp_path / "scan")
-    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    import_skin_scan(bpy, s, tmp_path / "scan")
     scan = s.scan
     image_of = module("scene.materials").image_of
     assert scan.data.uv_layers and image_of(scan.data.materials[0]) is not None
@@ -289,10 +297,7 @@ def test_a_ply_scan_in_the_cts_frame_stays_and_gives_its_vertex_colours(bpy_scen
     bpy = bpy_scene
     s = open_blend(bpy, siemens_face)
     m = md()
-    path = synthetic_scan.make_scan(ft, m.world_vertices(s.ct_skin),
-                                    m.mesh_triangles(s.ct_skin.data), tmp_path / "ply", "ply",
-                                    in_ct_frame=True)
-    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    import_skin_scan(bpy, s, tmp_path / "ply", "ply", in_ct_frame=True)
     assert "vertex colours" in s.scan_report
     before = m.world_vertices(s.scan)
     assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
@@ -318,16 +323,15 @@ def test_the_siemens_scan_registers_from_any_pose_by_the_search_alone(bpy_scene,
     bpy = bpy_scene
     s = open_blend(bpy, siemens_face)
     m = md()
-    skin_v, skin_f = m.world_vertices(s.ct_skin), m.mesh_triangles(s.ct_skin.data)
-    path = synthetic_scan.make_scan(ft, skin_v, skin_f, tmp_path / "scan")
-    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    import_skin_scan(bpy, s, tmp_path / "scan")
     world = m.world_vertices(s.scan).astype(np.float64)
     to_ct = synthetic_scan.scanner_to_ct()
     truth = world @ to_ct[:3, :3].T + to_ct[:3, 3]
+    skin = m.world_vertices(s.ct_skin), m.mesh_triangles(s.ct_skin.data)
     for label, pose in (("as it comes", np.eye(4)),
                         ("turned at random", sc.random_pose(np.random.default_rng(31)))):
         moved = sc.apply(pose, world)
-        r = core("registration").register_scan(moved, skin_v, skin_f, name="scan")
+        r = core("registration").register_scan(moved, *skin, name="scan")
         err = np.linalg.norm(sc.apply(r.matrix, moved) - truth, axis=1)
         print(f"Siemens scan {label}: {r.start}, the centred guess won: {r.centred}; "
               f"overlap {r.overlap:.0%}; error median {np.median(err) / MM:.5f}, max "
@@ -386,10 +390,7 @@ def test_bad_input_leaves_the_scene_as_it_was(bpy_scene, siemens_face, tmp_path)
     with pytest.raises(RuntimeError, match="not a mesh Face Tissue reads"):
         bpy.ops.facetissue.import_scan(filepath=str(tmp_path / "scan.xyz"))
     # A target farther away than any match.
-    path = synthetic_scan.make_scan(ft, m.world_vertices(s.ct_skin),
-                                    m.mesh_triangles(s.ct_skin.data), tmp_path / "far", "ply",
-                                    in_ct_frame=True)
-    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    import_skin_scan(bpy, s, tmp_path / "far", "ply", in_ct_frame=True)
     s.scan.location.z += 1.0
     bpy.context.view_layer.update()
     with pytest.raises(RuntimeError, match="no face vertex has a match"):
@@ -518,9 +519,7 @@ def test_thickness_from_a_scan_run_is_the_ct_skin_runs(bpy_scene, siemens_face, 
     assert bpy.ops.facetissue.adapt_face(target='CT_SKIN') == {'FINISHED'}
     ct_run = landmark_thickness(s)
     s = open_blend(bpy, siemens_face)
-    path = synthetic_scan.make_scan(ft, m.world_vertices(s.ct_skin),
-                                    m.mesh_triangles(s.ct_skin.data), tmp_path / "scan")
-    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    import_skin_scan(bpy, s, tmp_path / "scan")
     assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
     assert bpy.ops.facetissue.refine_icp(target='SCAN') == {'FINISHED'}
     assert bpy.ops.facetissue.adapt_face(target='SCAN') == {'FINISHED'}
