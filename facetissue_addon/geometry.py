@@ -54,6 +54,20 @@ def closest_on_mesh(vertices: np.ndarray, triangles: np.ndarray, candidates: int
     return closest
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (3, ...) arrays, coordinates first (a row array's ``.T``): the
+    same products and differences as ``np.cross``, without its axis bookkeeping, which
+    costs more than the arithmetic on small arrays."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.multiply(a[1], b[2], out=out[0])
+    out[0] -= a[2] * b[1]
+    np.multiply(a[2], b[0], out=out[1])
+    out[1] -= a[0] * b[2]
+    np.multiply(a[0], b[1], out=out[2])
+    out[2] -= a[1] * b[0]
+    return out
+
+
 def welded(vertices: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
     """(N,) for each vertex the first one at its place (itself when alone): the one vertex
     that formats splitting a surface (STL's every triangle, glTF's UV seams) made many.

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import FaceTissueError
+from ..geometry import cross
 from ..tissue.prisms import corner_jacobians, topology
 
 SKIN, BONE, FASCIA = 0, 1, 2  # node layers; the JSON names them
@@ -128,18 +129,6 @@ def corner_major(a: np.ndarray) -> np.ndarray:
 def wedge_major(a: np.ndarray) -> np.ndarray:
     """The inverse of ``corner_major``."""
     return np.ascontiguousarray(np.transpose(a, (2, 0, 1)))
-
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of (3, ...) arrays, coordinates first (numpy's is slow here)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    np.multiply(a[1], b[2], out=out[0])
-    out[0] -= a[2] * b[1]
-    np.multiply(a[2], b[0], out=out[1])
-    out[1] -= a[0] * b[2]
-    np.multiply(a[0], b[1], out=out[2])
-    out[2] -= a[1] * b[0]
-    return out
 
 
 def volume_scale(rest_volume: np.ndarray) -> np.ndarray:

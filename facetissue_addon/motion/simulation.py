@@ -52,6 +52,7 @@ import scipy.sparse.linalg as spla
 
 from ..errors import FaceTissueError
 from ..face import mediapipe
+from ..geometry import cross
 from ..progress import Progress
 from ..tissue.prisms import topology, vertex_normals
 from .mass_spring import (
@@ -59,7 +60,6 @@ from .mass_spring import (
     WEDGE_WEIGHTS,
     MassSpring,
     corner_major,
-    cross,
     volume_scale,
     wedge_volumes,
 )

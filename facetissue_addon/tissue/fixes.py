@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FaceTissueError
+from ..geometry import cross
 from ..threads import one_blas_thread
 from .prisms import Topology, fan_fronts, inverted_prisms, topology
 
@@ -22,13 +23,19 @@ MARGIN = 1e-3
 KEEPS = ("THICKNESS", "BONE")
 
 
+def _row_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """np.cross of (n, 3) arrays, to the last bit (geometry.cross on their columns), laid
+    out as np.cross's: einsum and norm sum another layout in another order."""
+    return np.ascontiguousarray(cross(u.T, v.T).T)
+
+
 def relative_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(F, 6) corner Jacobians over |triangle normal| x |pillar|: the sine of each
     pillar's angle to its triangle's plane (positive when proper)."""
     a, b, c = (outer[triangles[:, k]] for k in range(3))
     ai, bi, ci = (inner[triangles[:, k]] for k in range(3))
     out = []
-    for n in (_cross(b - a, c - a), _cross(bi - ai, ci - ai)):
+    for n in (_row_cross(b - a, c - a), _row_cross(bi - ai, ci - ai)):
         ln = np.linalg.norm(n, axis=1)
         for p in (a - ai, b - bi, c - ci):
             out.append(np.einsum("ij,ij->i", n, p)
@@ -305,16 +312,6 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     return q
 
 
-def _cross(u, v):
-    """np.cross of (n, 3) arrays, the same products and differences, without its axis
-    bookkeeping (which costs more than the arithmetic on small arrays)."""
-    out = np.empty_like(u)
-    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
-    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
-    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-    return out
-
-
 BARRIER = 0.05  # the relative corner Jacobian untangle aims at, above MARGIN
 
 
@@ -349,7 +346,7 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         q = unpack(x)
         qa, qb, qc = (q[prisms[:, k]] for k in range(3))
         e1, e2 = qb - qa, qc - qa
-        n_in = _cross(e1, e2)
+        n_in = _row_cross(e1, e2)
         total = 0.0
         outer_parts, inner_parts, own_parts = [], [], []
         for k, pk in enumerate((a, b, c)):
@@ -362,7 +359,7 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
             short = np.maximum(BARRIER - np.einsum("ij,ij->i", n_in, w) / scale, 0.0)
             total += weight * np.sum(short ** 2)
             coef = (-2 * weight * short / scale)[:, None]
-            gb, gc = _cross(e2, w), _cross(w, e1)
+            gb, gc = _row_cross(e2, w), _row_cross(w, e1)
             inner_parts += [coef * gb, coef * gc, -coef * (gb + gc)]
             own_parts.append(-coef * n_in)
         # np.add.at's order: per corner k, the outer term, then b, c, a, then its own
