@@ -4,12 +4,14 @@ colours, STL, glTF), into metres; what a failed import added is removed again.""
 import contextlib
 import os
 
+import bmesh
 import bpy
 import numpy as np
 
 from ..facetissue_addon import units as un
 from ..facetissue_addon.errors import FaceTissueError
-from .meshes import mesh_triangles, scale_object, world_vertices
+from ..facetissue_addon.geometry import largest_piece, welded
+from .meshes import mesh_triangles, mesh_vertices, scale_object, world_vertices
 
 MESH_FILTER = "*.obj;*.ply;*.stl;*.glb;*.gltf"
 MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".glb", ".gltf")
@@ -109,11 +111,6 @@ def import_mesh(context, path: str, units: str = 'AUTO', scale: float = 0.0,
 def keep_largest_piece(obj) -> tuple[int, int]:
     """The object's mesh cut to its largest connected piece (the face; loose bits of a
     scan go), UVs and colours kept: (pieces dropped, vertices dropped)."""
-    import bmesh
-
-    from ..facetissue_addon.geometry import largest_piece
-    from .meshes import mesh_vertices
-
     me = obj.data
     keep, dropped = largest_piece(mesh_vertices(me), mesh_triangles(me))
     gone = int(np.count_nonzero(~keep))
@@ -135,11 +132,6 @@ def merge_duplicates(obj) -> int:
     splits at UV seams and sharp edges): a scan is one surface, its seams no holes. UVs
     and corner colours stay on the corners; a merged vertex keeps one of its (equal)
     point colours. Returns how many vertices went."""
-    import bmesh
-
-    from ..facetissue_addon.geometry import welded
-    from .meshes import mesh_vertices
-
     me = obj.data
     v = mesh_vertices(me)
     first = welded(v)
