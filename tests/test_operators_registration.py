@@ -331,8 +331,8 @@ def test_a_binary_ply_in_metres_y_up_turned_with_a_hole_and_a_loose_piece(head_s
     err = np.linalg.norm(world - truth, axis=1)
     print(f"binary PLY: error median {np.median(err) * 1000:.4f}, 95% "
           f"{np.percentile(err, 95) * 1000:.4f} mm")
-    # measured 0.0021 / 0.0032 mm (the goal 0.3 / 0.6)
-    assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3
+    # measured 0.0020 / 0.0029 mm, in bpy 5.0 and Blender 4.3 alike (the goal 0.3 / 0.6)
+    assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0035e-3
 
 
 @pytest.mark.slow  # measured 5.5 s (49 s before the search was sped up): it all runs
@@ -383,8 +383,8 @@ def test_a_textured_obj_in_mm_facing_away_upper_face_only(head_scene, tmp_path):
     err = np.linalg.norm(md.world_vertices(s.scan) - truth, axis=1)
     print(f"textured OBJ: error median {np.median(err) * 1000:.4f}, 95% "
           f"{np.percentile(err, 95) * 1000:.4f} mm")
-    # measured 0.0020 / 0.0026 mm (the goal 0.3 / 0.6)
-    assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.005e-3
+    # measured 0.0020 / 0.0027 mm, in bpy 5.0 and Blender 4.3 alike (the goal 0.3 / 0.6)
+    assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0033e-3
 
 
 # STL and glTF: formats that split the surface (STL every triangle, glTF at UV seams; a
@@ -483,5 +483,5 @@ def test_a_split_scan_registers_from_a_random_pose_and_unit(head_scene, tmp_path
     err = np.linalg.norm(md.world_vertices(s.scan) - truth, axis=1)
     print(f"{kind} in {unit}: error median {np.median(err) * 1000:.4f}, 95% "
           f"{np.percentile(err, 95) * 1000:.4f} mm")
-    # measured 0.0021 / 0.0030 (STL), 0.0019 / 0.0030 mm (glTF); the goal 0.3 / 0.6
-    assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3
+    # measured 0.0021 / 0.0030 (STL), 0.0019 / 0.0030 mm (glTF), in bpy 5.0 and Blender 4.3
+    assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0036e-3
