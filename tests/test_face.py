@@ -532,4 +532,4 @@ def test_thickness_from_a_scan_run_is_the_ct_skin_runs(bpy_scene, siemens_face, 
     # normals where the scan lies on it: with the scan's own (15 degrees off the skin's at
     # a sliver of the re-meshed scan, at mso left) it was 0.149 / 0.836 mm. What is left:
     # the two faces lie 0.35 mm apart along the skin (median), 0.6 mm at sm.
-    assert np.median(diff) < 0.15 * MM and diff.max() < 0.5 * MM
+    assert np.median(diff) < 0.12 * MM and diff.max() < 0.45 * MM  # the goal: 0.5 mm
