@@ -162,3 +162,37 @@ def test_siemens_bone_maps_the_skull_and_closes_it():
     e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
     _, counts = np.unique(e, axis=0, return_counts=True)
     assert (filled > 0).all() and (counts == 2).all()
+
+
+@pytest.mark.parametrize("wrap", [False, True])
+def test_biharmonic_fill_is_scikit_images_inpainting(wrap):
+    """The fill solves Damelin and Hoang's equations itself (a symmetric factorisation):
+    the same cells as scikit-image's own solver, on small maps with holes on every edge,
+    rows with no good cell, and a hole across the seam."""
+    from skimage.restoration import inpaint_biharmonic
+
+    rng = np.random.default_rng(7)
+    for rows, cols, share in [(9, 12, 0.3), (14, 10, 0.6), (20, 24, 0.85), (6, 40, 0.5)]:
+        radius = rng.uniform(0.04, 0.09, (rows, cols))
+        bad = rng.random((rows, cols)) < share
+        bad[0, :] = True  # a whole row: the fill clips its overshoot to the good range
+        bad[:, 0] |= wrap  # the seam
+        pad = cols // 4 if wrap else 0
+        expected = inpaint_biharmonic(np.pad(radius, ((0, 0), (pad, pad)), mode="wrap"),
+                                      np.pad(bad, ((0, 0), (pad, pad)), mode="wrap"))
+        filled = core.exo_surface.fill_biharmonic(radius, bad, wrap)
+        assert filled.dtype == np.float32
+        np.testing.assert_allclose(filled, expected[:, pad:pad + cols], rtol=0, atol=1e-7)
+        assert (filled[~bad] == radius[~bad].astype(np.float32)).all()
+
+
+def test_biharmonic_fill_reproduces_a_smooth_map():
+    """A field whose discrete Laplacian is zero (a plane plus x^2 - y^2) is biharmonic:
+    filled back exactly where it is bad, away from the reflecting edges."""
+    rows, cols = 30, 30
+    y, x = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    radius = 0.05 + 1e-4 * (x - 3 * y) + 1e-5 * (x * x - y * y)  # harmonic, so biharmonic
+    bad = np.zeros((rows, cols), bool)
+    bad[10:20, 8:22] = True
+    filled = core.exo_surface.fill_biharmonic(radius, bad, False)
+    np.testing.assert_allclose(filled[bad], radius[bad], rtol=0, atol=2e-7)
