@@ -52,7 +52,9 @@ class ModelCache:
                             m.zone_angle, m.fall_off_start, m.fall_off_end, m.force, m.minor)
                            for m in muscles)
         if muscle_key != self.muscle_key or self.simulation is None:
-            self.simulation = sim.Simulation(ms, muscles, nearest)
+            # the rest factorisation and the skull's pieces carry over from any simulation
+            # of this model: a muscle edited, or the template added, costs no new one
+            self.simulation = sim.Simulation(ms, muscles, nearest, like=self._like())
             self.preview = None
             self.muscle_key = muscle_key
         return self.simulation
@@ -61,8 +63,16 @@ class ModelCache:
         """The model without muscles (a surgical prediction moves bone only)."""
         ms, nearest = self.model(context)
         if self.bone is None:
-            self.bone = sim.Simulation(ms, [], nearest)
+            self.bone = sim.Simulation(ms, [], nearest, like=self._like())
         return self.bone
+
+    def _like(self):
+        return self.simulation if self.simulation is not None else self.bone
+
+    def warm(self, context):
+        """Build the model, its skull and its rest factorisation now (the tissue was just
+        built, or the muscles placed), so the first expression costs what later ones do."""
+        self.bone_simulation(context).warm()
 
 
 cache = ModelCache()

@@ -143,6 +143,29 @@ def test_a_keyframed_bake_plays_back_from_its_point_cache(bpy_scene, skull_scene
 
 
 @needs_data
+def test_a_muscle_placed_warms_the_model_for_the_first_expression(bpy_scene, skull_scene):
+    """Issue 21: the first expression after the muscles are placed costs what later ones
+    do. Placing a muscle makes the rest factorisation; the muscles' simulation shares it
+    (and the skull's pieces), and a muscle edited makes none again."""
+    bpy = bpy_scene
+    open_scene(bpy, skull_scene)
+    cache = module("operators.motion_model").cache
+    muscles = module("scene.muscles")
+    cache.clear()
+    zyg = bpy.data.objects["zygomaticus_major.L"]
+    assert bpy.ops.facetissue.add_muscle(head_vertex=50, tail_vertex=61, force=2.0) \
+        == {'FINISHED'}
+    rest = cache.bone
+    assert rest is not None and rest.factorisations == 1 and "static" in rest._shared["factors"]
+    first = cache.simulation_for(bpy.context, muscles.scene_muscles(bpy.context.scene))
+    assert first._shared is rest._shared and first.skull_point is rest.skull_point
+    zyg.facetissue_muscle.force *= 1.5  # an edited muscle: a new simulation, the same rest
+    second = cache.simulation_for(bpy.context, muscles.scene_muscles(bpy.context.scene))
+    assert second is not first and second._shared is rest._shared
+    assert first.factorisations == second.factorisations == 0
+
+
+@needs_data
 def test_live_preview_follows_the_activations(bpy_scene, skull_scene):
     bpy = bpy_scene
     s = open_scene(bpy, skull_scene)

@@ -217,6 +217,40 @@ def test_displacement_grows_with_activation():
                                atol=0.003)  # as measured
 
 
+def test_a_simulation_like_another_shares_its_rest_and_solves_the_same():
+    """Issue 21: the first expression costs what later ones do. A simulation made like
+    another of the same model (other muscles) reuses its skull pieces and its rest
+    factorisation, and gives the same steady state to the last bit."""
+    sim_mod = core.simulation
+    ms = build(slab(11, bump=0.0005))
+    calls = []
+    plane = plane_nearest(-0.0005)
+
+    def nearest(points):
+        calls.append(len(points))
+        return plane(points)
+
+    fresh = sim_mod.Simulation(ms, [a_muscle(ms, force=2.0)], nearest)
+    assert len(calls) == 6  # the skull's five probes of every free node, the muscle's one
+    expected = sim_mod.steady_state(fresh, {"test": 1.0})
+    assert expected.factorisations >= 1  # the rest one among them
+    bone = sim_mod.Simulation(ms, [], nearest)
+    bone.warm()
+    bone.warm()  # made once
+    assert bone.factorisations == 1
+    calls.clear()
+    like = sim_mod.Simulation(ms, [a_muscle(ms, force=2.0)], nearest, like=bone)
+    assert len(calls) == 1  # the muscle's own: the skull's pieces were there
+    solve = sim_mod.steady_state(like, {"test": 1.0})
+    assert solve.factorisations == expected.factorisations - 1  # the rest one was there
+    assert np.array_equal(solve.positions, expected.positions) and solve.converged
+    assert solve.iterations == expected.iterations
+    # another model, or another skull, shares nothing
+    other = sim_mod.Simulation(build(slab(11, bump=0.0005)), [], nearest, like=bone)
+    assert other._shared is not bone._shared
+    assert sim_mod.Simulation(ms, [], plane, like=bone)._shared is not bone._shared
+
+
 # -- integration paths -------------------------------------------------------------------------
 
 def test_bake_and_preview_reach_the_steady_state():

@@ -186,7 +186,12 @@ class Simulation:
     ``registration.bvh_nearest`` makes it); without it there is no skull force."""
 
     def __init__(self, ms: MassSpring | None, muscles: Sequence[Muscle] = (),
-                 nearest: Callable | None = None, skull_factor: float = SKULL_FACTOR):
+                 nearest: Callable | None = None, skull_factor: float = SKULL_FACTOR,
+                 like: "Simulation | None" = None):
+        """``like``: another simulation of the same model and skull (other muscles), whose
+        pieces of exo-surface and rest factorisations this one shares: they depend on
+        neither the muscles nor their activations, so a muscle edited costs no new
+        factorisation."""
         if ms is None or ms.triangles is None or len(ms.triangles) == 0:
             raise FaceTissueError("no tissue: build the tissue (and its mass-spring model) "
                                   "first")
@@ -238,9 +243,15 @@ class Simulation:
         self.nearest = nearest
         k_sum = np.bincount(i, self.k, m) + np.bincount(j, self.k, m)
         self.kc = skull_factor * k_sum
+        same = like is not None and like.ms is ms and like.nearest is nearest \
+            and like.skull_factor == skull_factor
+        # the rest factorisations, made at the rest shape without muscles or contact, and
+        # the skull's pieces: the same for every simulation of this model
+        self._shared: dict = like._shared if same else {}
+        self.skull_factor = skull_factor
         if nearest is not None:
             self._skull_surface(nearest)
-        self._factors: dict = {}
+        self._kept: dict = {}  # factorisations a solve made on its way and kept (``keep``)
         self.factorisations = 0
         self._lip_contact(ms, k_sum)
 
@@ -340,6 +351,11 @@ class Simulation:
         normals SKULL_PROBE around q), phi(x) = n.(x - q) + (x - q)^T S (x - q) / 2, the
         signed distance to second order. Smooth, so Newton does not zigzag over the
         facets (whose normals jump), and good for sliding a few centimetres."""
+        if "skull" in self._shared:
+            (self.skull_point, self.skull_normal, self.skull_shape, self.skull_rest,
+             self.allowed_rest, self.allowed_posed) = self._shared["skull"]
+            self.allowed = self.allowed_rest
+            return
         x0 = self.x0[self.free]
         q, nrm = nearest(x0)
         nrm = np.asarray(nrm, np.float64)
@@ -378,6 +394,8 @@ class Simulation:
             on = (k >= 0) & (k < self.n)
             on[on] = upper[k[on]]
             self.allowed_posed[on] = phi[on]
+        self._shared["skull"] = (self.skull_point, self.skull_normal, self.skull_shape,
+                                 self.skull_rest, self.allowed_rest, self.allowed_posed)
 
     def _distance(self, x):
         """The free nodes' signed distances to their piece of exo-surface and gradients."""
@@ -634,9 +652,19 @@ class Simulation:
         return (h + _block_diagonal(blocks)).tocsc()
 
     def _factor(self, key, x, a, contact, inertia_diag):
-        if key not in self._factors:
-            self._factors[key] = self.factorise(x, a, contact, inertia_diag)
-        return self._factors[key]
+        """The factorisation named ``key``: one a solve kept, else the rest one (``x`` the
+        rest shape, no activation, no contact), made once for the model's simulations."""
+        if key in self._kept:
+            return self._kept[key]
+        rest = self._shared.setdefault("factors", {})
+        made = "static" if key is None and inertia_diag is None else key  # the same matrix
+        if made not in rest:
+            rest[made] = self.factorise(x, a, contact, inertia_diag)
+        return rest[made]
+
+    def warm(self) -> None:
+        """Make the rest factorisation a steady state starts from, if not made yet."""
+        self._factor("static", self.x0, np.zeros(len(self.muscles.muscles)), None, None)
 
     def factorise(self, x, a, contact=None, inertia_diag=None):
         """One sparse LU factorisation of the Hessian at ``x`` (SuperLU, symmetric mode)."""
@@ -674,7 +702,7 @@ class Simulation:
         solve = self._newton(solve, x, a, load, inertia, inertia_diag, lu, scale, made,
                              max_iterations)
         if keep and solve.preconditioner is not None:
-            self._factors[key] = solve.preconditioner
+            self._kept[key] = solve.preconditioner
         return solve
 
     def _newton(self, solve, x, a, load, inertia, inertia_diag, lu, scale, made,
