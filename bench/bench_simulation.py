@@ -50,8 +50,8 @@ def model_of(core, face, force=8.0):
     def vertex(x, z):
         return int(np.argmin(np.linalg.norm(xz - np.array([x, z]), axis=1)))
 
-    def simulation():
-        ms = core.mass_spring.build(tissue)
+    def simulation(ms=None, like=None):
+        ms = ms or core.mass_spring.build(tissue)
         muscles = []
         for side in (1, -1):
             for name, head, tail in (("cheek", (50, 10), (25, -30)),
@@ -62,8 +62,15 @@ def model_of(core, face, force=8.0):
                     force=force)
                 m.fall_off_end = 1.3 * m.length
                 muscles.append(m)
-        return ms, core.simulation.Simulation(ms, muscles, nearest)
+        return ms, core.simulation.Simulation(ms, muscles, nearest, like=like)
 
+    def rest(ms):
+        """The model's skull pieces and rest factorisation, as placing a muscle makes them."""
+        bone = core.simulation.Simulation(ms, [], nearest)
+        bone.warm()
+        return bone
+
+    simulation.rest = rest
     return case, simulation
 
 
@@ -97,11 +104,18 @@ def main():
     def warm():
         return sim_mod.steady_state(sim, half)
 
+    def first_on_a_warmed_model():
+        _ms, fresh = simulation(ms, like=warmed)  # the muscles' simulation, made anew
+        return sim_mod.steady_state(fresh, full)
+
     t_factor = best_of(factorise)
     last = {}
     t_cold = best_of(lambda: last.setdefault("cold", cold()))
     sim_mod.steady_state(sim, full)  # the factorisation kept from here on
     t_warm = best_of(lambda: last.__setitem__("warm", warm()))
+    t_rest = best_of(lambda: last.__setitem__("rest", simulation.rest(ms)))
+    warmed = last["rest"]
+    t_first = best_of(first_on_a_warmed_model)
     solve = last["cold"]
     moved = np.linalg.norm(solve.skin - ms.positions[:ms.n], axis=1).max() * 1000
     print(f"  steady state: {solve.iterations} Newton steps, {solve.linear_iterations} CG, "
@@ -112,6 +126,10 @@ def main():
           f"{t_cold / t_factor:.2f}")
     print(f"  steady state, warm (factor kept)    {t_warm * 1000:8.1f} ms  "
           f"{t_warm / t_factor:.2f}")
+    print(f"  the model warmed (a muscle placed)  {t_rest * 1000:8.1f} ms  "
+          f"{t_rest / t_factor:.2f}")
+    print(f"  then the first steady state         {t_first * 1000:8.1f} ms  "
+          f"{t_first / t_factor:.2f}  (its simulation made anew, sharing the rest)")
 
     def bake():
         ramp = np.concatenate([np.linspace(0, 1, 24), np.ones(26), np.linspace(1, 0, 24),

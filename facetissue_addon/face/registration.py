@@ -298,8 +298,10 @@ MIN_OVERLAP = 0.5  # a pose that puts less of the scan on the skin does not fit
 MAX_RESIDUAL = 0.0015  # nor one whose trimmed RMS is above 1.5 mm
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit, area-weighted vertex normals (the faces' winding sets their sign)."""
+def area_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit, area-weighted vertex normals (the faces' winding sets their sign): for the
+    nearest-point queries on scans and skins, where a sliver's angle should weigh little
+    (the tissue's pillars take ``prisms.vertex_normals``, angle-weighted as Blender's)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
@@ -320,7 +322,7 @@ def kd_nearest(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0.0,
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    normals = vertex_normals(v, f) if normals is None else normals
+    normals = area_normals(v, f) if normals is None else normals
     edge = float(np.median(np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1)))
     if spacing > edge:
         keep = spread(v, spacing)
@@ -507,7 +509,7 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     sv = np.asarray(skin_vertices, np.float64)
     if len(scan) < 10:
         raise FaceTissueError(f"{name}: {len(scan)} vertices are too few to register")
-    skin_normals = vertex_normals(sv, skin_faces)
+    skin_normals = area_normals(sv, skin_faces)
     fast = kd_nearest(sv, skin_faces, normals=skin_normals)
     coarse = kd_nearest(sv, skin_faces, spacing=0.004, normals=skin_normals)
     final_nearest = exact or fast
