@@ -126,7 +126,7 @@ def test_the_chin_advanced_and_the_jaw_opened(bpy_scene, skull_scene):
     assert "soft pogonion" in s.surgery_report and "NOT converged" not in s.surgery_report
     assert 0.6 * 6 <= d[POGONION] <= 1.05 * 6 and d[LABRALE_SUPERIUS] < 1.0
     assert "0 triangles flipped, 0 prisms inverted" in s.surgery_report
-    np.testing.assert_allclose(d[POGONION], 5.91, atol=0.15)  # measured 5.91 mm (0.98 x)
+    np.testing.assert_allclose(d[POGONION], 5.86, atol=0.1)  # measured 5.86 mm (0.98 x)
     assert face.data.color_attributes.active_color.name == "ft_displacement"
     assert face.data.shape_keys.key_blocks["FT Prediction"].value == 1.0
     # home again and the jaw opened by its preset: the lower lip down, the lips parted
@@ -139,11 +139,12 @@ def test_the_chin_advanced_and_the_jaw_opened(bpy_scene, skull_scene):
     print(f"jawOpen: lower lip down {-m[LABRALE_INFERIUS, 2]:.1f} mm, lips part "
           f"{gap / MM:.1f} mm, upper lip {np.linalg.norm(m[LABRALE_SUPERIUS]):.1f} mm")
     assert -m[LABRALE_INFERIUS, 2] >= 5.0 and gap >= 5 * MM
-    # measured: lower lip down 15.8 mm, the lips part 14.8 mm, the upper lip 1.8 mm (15.0,
-    # 13.6 and 4.8 mm before the upper lip's sliding fascia kept off the teeth)
+    # measured: lower lip down 13.8 mm, the lips part 14.2 mm, the upper lip 1.1 mm (15.8,
+    # 14.8 and 1.8 mm before its sliding fascia was tied to the maxilla; 15.0, 13.6 and
+    # 4.8 mm before it kept off the teeth)
     upper = np.linalg.norm(m[LABRALE_SUPERIUS])
     assert upper < 2.0
-    np.testing.assert_allclose([-m[LABRALE_INFERIUS, 2], gap / MM, upper], [15.78, 14.76, 1.79],
+    np.testing.assert_allclose([-m[LABRALE_INFERIUS, 2], gap / MM, upper], [13.75, 14.20, 1.13],
                                atol=0.3)
     assert "0 triangles flipped" in s.surgery_report
 

@@ -142,9 +142,10 @@ def test_mediapipe_rigid_and_chin(mediapipe):
     assert p.converged and p.flips == 0 and p.inverted == 0
     assert 0.6 <= ratio <= 1.05 and r["labrale superius"] < 1.0
     assert p.displacement[[10, 151, 9]].max() < 0.1 * MM
-    # measured: pogonion 5.94 mm (0.99), labrale superius 0.04, inferius 3.30, menton 7.18
+    # measured: pogonion 5.86 mm (0.98), labrale superius 0.06, inferius 3.15, menton 7.07
+    # (5.94, 0.04, 3.30, 7.18 before the upper lip's fascia was tied under a moved bone)
     np.testing.assert_allclose([r["soft pogonion"], r["labrale inferius"], r["menton"]],
-                               [5.94, 3.30, 7.18], atol=0.15)
+                               [5.86, 3.15, 7.07], atol=0.1)
 
 
 @pytest.mark.slow
@@ -166,12 +167,13 @@ def test_mediapipe_jaw_opens_about_the_condyles(mediapipe):
           f"{upper:.1f} mm, flips {p.flips}")
     assert p.converged and p.flips == 0 and p.inverted == 0
     assert -d[mp.LABRALE_INFERIUS, 2] >= 5.0 and gap >= 5 * MM
-    # measured: lower lip down 15.4 mm, the lips part 13.8 mm; the upper lip goes 2.4 mm
-    # (back 1.0, down 2.2: its sliding fascia keeps off the upper teeth, the cheeks ride
-    # on the mandible from 10 mm below the corners; it went 4.8 mm, back 4.4, before. The
-    # issue asks for 2 mm: see docs/surgery.md)
+    # measured: lower lip down 13.0 mm, the lips part 12.6 mm; the upper lip goes 1.6 mm
+    # (the issue asks for 2 at most): its sliding fascia keeps off the upper teeth and is
+    # held where the maxilla carries it (the vestibule's fold), the cheeks ride on the
+    # mandible from 10 mm below the corners. Untied it went 2.4 mm, down 2.2
     np.testing.assert_allclose([-d[mp.LABRALE_INFERIUS, 2], gap / MM, upper],
-                               [15.40, 13.81, 2.40], atol=0.3)
+                               [13.03, 12.61, 1.55], atol=0.3)
+    assert upper < 2.0
 
 
 def test_a_bake_follows_keyframed_segments_and_settles():

@@ -197,8 +197,9 @@ def pose(sim: Simulation, vertex_labels: np.ndarray, transforms) -> None:
     if sim.nearest is None:
         return
     # the upper lip keeps off the teeth under a moved bone (Simulation.allowed_posed)
-    sim.allowed = sim.allowed_posed if (np.asarray(vertex_labels) >= 0).any() \
-        else sim.allowed_rest
+    posed = bool((np.asarray(vertex_labels) >= 0).any())
+    sim.allowed = sim.allowed_posed if posed else sim.allowed_rest
+    sim.tied = posed
     q, nrm, shape = (a.copy() for a in sim.skull_rest)
     free_labels = vertex_labels[sim.free % n]
     for k, t in enumerate(transforms):

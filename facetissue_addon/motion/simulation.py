@@ -243,6 +243,10 @@ class Simulation:
         self.nearest = nearest
         k_sum = np.bincount(i, self.k, m) + np.bincount(j, self.k, m)
         self.kc = skull_factor * k_sum
+        # under a moved bone the upper lip's sliding fascia is held where its bone carries
+        # it (the vestibule's fold ties the lip to the maxilla): off until ``segments.pose``
+        self.tied = False
+        self.tie_nodes = np.zeros(0, np.int64)
         same = like is not None and like.ms is ms and like.nearest is nearest \
             and like.skull_factor == skull_factor
         # the rest factorisations, made at the rest shape without muscles or contact, and
@@ -351,9 +355,10 @@ class Simulation:
         normals SKULL_PROBE around q), phi(x) = n.(x - q) + (x - q)^T S (x - q) / 2, the
         signed distance to second order. Smooth, so Newton does not zigzag over the
         facets (whose normals jump), and good for sliding a few centimetres."""
+        self.tie_nodes = np.zeros(0, np.int64)
         if "skull" in self._shared:
             (self.skull_point, self.skull_normal, self.skull_shape, self.skull_rest,
-             self.allowed_rest, self.allowed_posed) = self._shared["skull"]
+             self.allowed_rest, self.allowed_posed, self.tie_nodes) = self._shared["skull"]
             self.allowed = self.allowed_rest
             return
         x0 = self.x0[self.free]
@@ -394,8 +399,17 @@ class Simulation:
             on = (k >= 0) & (k < self.n)
             on[on] = upper[k[on]]
             self.allowed_posed[on] = phi[on]
+            self.tie_nodes = self.free[on]
         self._shared["skull"] = (self.skull_point, self.skull_normal, self.skull_shape,
-                                 self.skull_rest, self.allowed_rest, self.allowed_posed)
+                                 self.skull_rest, self.allowed_rest, self.allowed_posed,
+                                 self.tie_nodes)
+
+    def _tie(self, x):
+        """(nodes, offsets from where their bone carries them) of the tied upper lip's
+        fascia, or None when nothing is tied."""
+        if not self.tied or not len(self.tie_nodes):
+            return None
+        return self.tie_nodes, x[self.tie_nodes] - self.anchor[self.tie_nodes]
 
     def _distance(self, x):
         """The free nodes' signed distances to their piece of exo-surface and gradients."""
@@ -470,6 +484,9 @@ class Simulation:
         lips = self._lips(x)
         if lips is not None:
             energy += 0.5 * float(np.sum(self.lip_k[lips[0]] * lips[1] ** 2))
+        tie = self._tie(x)
+        if tie is not None:
+            energy += 0.5 * float(np.sum(self.kc[tie[0]][:, None] * tie[1] ** 2))
         if load is not None:
             energy -= float(np.sum(load * (x - self.x0)))
         if inertia is not None:
@@ -497,6 +514,8 @@ class Simulation:
             for end, sign in ((0, -1.0), (1, 1.0)):
                 for c in range(3):
                     grad[:, c] += sign * np.bincount(self.lip_pairs[on, end], push[:, c], len(x))
+        if tie is not None:
+            grad[tie[0]] += self.kc[tie[0]][:, None] * tie[1]
         if load is not None:
             grad -= load
         if inertia is not None:
@@ -542,6 +561,8 @@ class Simulation:
             nodes, depth, nrm, where = contact
             blocks[nodes] += self.kc[nodes, None, None] * (
                 np.einsum("ki,kj->kij", nrm, nrm) - depth[:, None, None] * self.skull_shape[where])
+        if self._tie(x) is not None:
+            blocks[self.tie_nodes] += self.kc[self.tie_nodes, None, None] * np.eye(3)
         blocks = blocks[free]
         if inertia_diag is not None:
             blocks += inertia_diag[free, None, None] * np.eye(3)
@@ -644,6 +665,8 @@ class Simulation:
         if contact is not None:
             nodes, _depth, nrm, _w = contact
             blocks[nodes] += self.kc[nodes, None, None] * np.einsum("ki,kj->kij", nrm, nrm)
+        if self._tie(x) is not None:
+            blocks[self.tie_nodes] += self.kc[self.tie_nodes, None, None] * np.eye(3)
         blocks = blocks[self.free]
         if inertia_diag is not None:
             blocks += inertia_diag[self.free, None, None] * np.eye(3)
