@@ -282,6 +282,51 @@ def test_lip_contact_force_and_stiffness_are_its_energys_derivatives():
     np.testing.assert_allclose(with_lips[0] - without[0], part, atol=1e-9 * np.abs(part).max())
 
 
+def test_the_lip_tie_force_and_stiffness_are_its_energys_derivatives():
+    """The upper lip's fascia tied where its bone carries it (under a posed bone): its
+    energy k_c |x - anchor|^2 / 2 exactly, its force and stiffness that energy's
+    derivatives, nothing while untied, and a rigid move of all the bone leaves it at 0."""
+    ms, sim = _rigid_case()
+    n = int(np.sqrt(ms.n))
+    sim.tie_nodes = sim.free[(sim.free >= ms.n) & (sim.free < 2 * ms.n)][: n]
+    assert len(sim.tie_nodes) > 3
+    rng = np.random.default_rng(5)
+    x = ms.positions + rng.normal(size=ms.positions.shape) * 1e-4 * ~ms.fixed[:, None]
+    a = np.zeros(0)
+    untied = sim.energy(x, a)
+    sim.tied = True
+    offset = x[sim.tie_nodes] - sim.anchor[sim.tie_nodes]
+    by_hand = 0.5 * float(np.sum(sim.kc[sim.tie_nodes] * np.sum(offset ** 2, axis=1)))
+    assert by_hand > 0
+    np.testing.assert_allclose(sim.energy(x, a) - untied, by_hand, rtol=1e-9)
+    e, g, contact = sim.energy(x, a, gradient=True)
+    dx = rng.normal(size=x.shape) * 1e-7 * ~ms.fixed[:, None]
+    numeric = (sim.energy(x + dx, a) - sim.energy(x - dx, a)) / 2
+    np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-5)
+    _e, g2, _c = sim.energy(x + dx, a, gradient=True)
+    v = dx[sim.free].ravel()
+    hv = sim._operator(x, a, contact, None)(v)
+    np.testing.assert_allclose(hv, (g2 - g)[sim.free].ravel(), rtol=1e-3,
+                               atol=1e-3 * np.abs(hv).max())
+    tied = sim.hessian(x, a, contact) @ v, hv
+    sim.tied = False
+    part = tied[1] - sim._operator(x, a, contact, None)(v)
+    np.testing.assert_allclose(tied[0] - sim.hessian(x, a, contact) @ v, part,
+                               atol=1e-9 * np.abs(part).max())
+    at = np.searchsorted(sim.free, sim.tie_nodes)  # the tied nodes' rows: k_c times the move
+    np.testing.assert_allclose(part.reshape(-1, 3)[at],
+                               sim.kc[sim.tie_nodes, None] * v.reshape(-1, 3)[at], rtol=1e-9)
+    # posed: tied by segments.pose; a rigid move of every vertex carries the anchors along
+    seg = core.segments
+    turned = seg.Rigid.about([0.0, 0.0, -0.02], (0.0, 1.0, 0.0), np.radians(10), (0, 0, 2 * MM))
+    seg.pose(sim, np.zeros(ms.n, np.int64), [turned])
+    assert sim.tied
+    moved = turned.apply(ms.positions)
+    np.testing.assert_allclose(sim._tie(moved)[1], 0.0, atol=1e-15)
+    seg.pose(sim, np.full(ms.n, -1), [])
+    assert not sim.tied and sim._tie(x) is None
+
+
 def test_muscles_ride_on_the_bone():
     """With a muscle pulling, a rigid move of all the bone moves the steady state
     rigidly: the muscle's head and its plane of pull go with the bone."""
