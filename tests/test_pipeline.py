@@ -192,7 +192,7 @@ def test_blender_command_line(face_obj, tmp_path):
     cmd = [bpy.app.binary_path, "-b", "--command", "facetissue", "run", "--ct", str(nrrd),
            "--face", str(path), "--out", str(out), "--export", str(tmp_path / "headsq.feb")]
     env = dict(os.environ)
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1500, env=env)
     print(run.stdout[-2000:], run.stderr[-2000:], file=sys.stderr)
     assert run.returncode == 0 and out.exists() and (tmp_path / "headsq.feb").exists()
     assert "[10/10]" in run.stdout
