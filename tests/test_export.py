@@ -297,3 +297,117 @@ def test_bad_input_leaves_no_file(tissue_scene, tmp_path):
     with pytest.raises(RuntimeError, match="Build the tissue first"):
         bpy.ops.facetissue.export_tissue('EXEC_DEFAULT', filepath=str(tmp_path / "x.vtu"))
     assert not (tmp_path / "x.vtu").exists()
+
+
+# -- small models, exact figures (no scene) ------------------------------------------------------
+
+def one_prism(height=0.01, reason=None):
+    """One face triangle (legs 3 and 4 mm) at z = height above its inner triangle at z = 0."""
+    inner = np.array([[0.0, 0.0, 0.0], [0.003, 0.0, 0.0], [0.0, 0.004, 0.0]])
+    return core.export.TissueModel(inner + [0.0, 0.0, height], inner, np.array([[0, 1, 2]]),
+                                   reason=reason)
+
+
+def test_wedge_volumes_are_exact_under_affine_maps():
+    """The unit right wedge has volume 1/2; any affine image of it det(A) / 2, its quads
+    staying planar: the five faces close it whatever the map."""
+    ex = core.export
+    unit = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]])
+    wedge = np.arange(6)[None, :]
+    assert ex.wedge_volumes(unit, wedge) == pytest.approx([0.5], abs=1e-15)
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        a = rng.normal(size=(3, 3))
+        if np.linalg.det(a) < 0:
+            a[:, 0] *= -1
+        points = unit @ a.T + rng.normal(size=3)
+        np.testing.assert_allclose(ex.wedge_volumes(points, wedge), [np.linalg.det(a) / 2],
+                                   rtol=1e-12)
+    # a sheared wedge (the top triangle slid aside): area times height
+    model = one_prism(0.01)
+    sheared = model.points + np.r_[np.zeros((3, 3)), np.tile([0.002, -0.001, 0.0], (3, 1))]
+    skin_first = np.concatenate([model.triangles, model.triangles + 3], axis=1)
+    np.testing.assert_allclose(ex.wedge_volumes(model.points, model.wedges), [6e-6 * 0.01],
+                               rtol=1e-12)
+    np.testing.assert_allclose(ex.wedge_volumes(sheared, model.wedges), [6e-6 * 0.01],
+                               rtol=1e-12)
+    np.testing.assert_allclose(ex.wedge_volumes(sheared, skin_first), [-6e-6 * 0.01],
+                               rtol=1e-12)
+    # two wedges at once, each its own
+    two = np.concatenate([unit, unit * [2.0, 1.0, 3.0] + 5.0])
+    np.testing.assert_allclose(ex.wedge_volumes(two, np.array([range(6), range(6, 12)])),
+                               [0.5, 3.0], rtol=1e-12)
+
+
+def test_a_model_knows_its_nodes_and_layers():
+    ex = core.export
+    model = one_prism(0.01)
+    assert model.n == 3
+    np.testing.assert_allclose(model.thickness, 0.01, rtol=1e-12)
+    np.testing.assert_array_equal(model.wedges, [[3, 4, 5, 0, 1, 2]])
+    np.testing.assert_array_equal(model.points[:3], model.outer)
+    np.testing.assert_array_equal(model.points[3:], model.inner)
+    np.testing.assert_array_equal(model.layer, [ex.SKIN] * 3 + [ex.BONE] * 3)
+    assert ex.VTU_SWAP == [0, 2, 1, 3, 5, 4]
+
+
+def test_export_summaries_and_small_files(tmp_path):
+    ex = core.export
+    model = one_prism(0.01, reason=np.array([0, 11, 5]))
+    assert ex.export(str(tmp_path / "a.vtu"), model) == "a.vtu: 6 nodes, 1 wedges"
+    assert ex.export(str(tmp_path / "a.msh"), model) == "a.msh: 6 nodes, 1 wedges"
+    assert ex.export(str(tmp_path / "a.inp"), model) == "a.inp: 6 nodes, 1 wedges"
+    assert ex.export(str(tmp_path / "A.FEB"), model) == "A.FEB: 6 nodes, 1 penta6, bone fixed"
+    assert ex.export(str(tmp_path / "a.csv"), model) == "a.csv: 3 vertices"
+    text = ex.export(str(tmp_path / "a.json"), model)
+    assert text.startswith("a.json: 9 masses, ") and " prism layers, time step " in text
+    doc = json.loads((tmp_path / "a.json").read_text())
+    assert doc["format"] == "facetissue-mass-spring" and doc["version"] == 1
+    rows = (tmp_path / "a.csv").read_text().splitlines()
+    assert rows[1:] == ["0,0.000000,0.000000,0.010000,10.0000,0",
+                        "1,0.003000,0.000000,0.010000,10.0000,11",
+                        "2,0.000000,0.004000,0.010000,10.0000,5"]
+    ex.export(str(tmp_path / "b.csv"), one_prism(0.0125))  # no reasons known: -1
+    assert (tmp_path / "b.csv").read_text().splitlines()[2] == \
+        "1,0.003000,0.000000,0.012500,12.5000,-1"
+    import meshio
+
+    inp = meshio.read(tmp_path / "a.inp")
+    np.testing.assert_array_equal(inp.point_sets["SKIN"], [0, 1, 2])
+    np.testing.assert_array_equal(inp.point_sets["BONE"], [3, 4, 5])
+    vtu = meshio.read(tmp_path / "a.vtu")
+    np.testing.assert_allclose(vtu.point_data["thickness"], 0.01, rtol=1e-12)
+    np.testing.assert_array_equal(vtu.point_data["layer"], [ex.SKIN] * 3 + [ex.BONE] * 3)
+    with pytest.raises(core.errors.FaceTissueError, match=r"unknown extension '\(none\)'"):
+        ex.export(str(tmp_path / "noext"), model)
+    with pytest.raises(core.errors.FaceTissueError, match=r"unknown extension '\.stl'"):
+        ex.export(str(tmp_path / "a.stl"), model)
+
+
+def test_febio_file_declares_its_encoding_material_and_node_sets(tmp_path):
+    """Chabanas, Luboz and Payan 2003's soft tissue: E = 15 kPa; v = 0.45."""
+    ex = core.export
+    path = tmp_path / "a.feb"
+    ex.export(str(path), one_prism(0.01))
+    assert path.read_bytes().startswith(b"<?xml version='1.0' encoding='ISO-8859-1'?>")
+    root = ET.parse(path).getroot()
+    material = root.find("Material/material")
+    assert float(material.find("E").text) == 15000.0
+    assert float(material.find("v").text) == 0.45
+    assert float(material.find("density").text) == 1050.0
+    assert root.find("Mesh/NodeSet[@name='Skin']").text == "1,2,3"
+    assert root.find("Mesh/NodeSet[@name='Bone']").text == "4,5,6"
+    assert [e.text for e in root.find("Mesh/Elements")] == ["4,5,6,1,2,3"]
+    assert root.find("Mesh/Nodes")[1].text == "0.003,0,0.01"
+
+
+def test_nothing_to_export_or_inverted_is_refused():
+    ex = core.export
+    model = one_prism(0.01)
+    ex.check_exportable(model, np.zeros(1, bool), False)
+    ex.check_exportable(model, np.ones(1, bool), True)
+    with pytest.raises(core.errors.FaceTissueError, match="^1 inverted prisms"):
+        ex.check_exportable(model, np.ones(1, bool), False)
+    empty = ex.TissueModel(model.outer, model.inner, np.zeros((0, 3), np.int64))
+    with pytest.raises(core.errors.FaceTissueError, match="no prisms to export"):
+        ex.check_exportable(empty, np.zeros(0, bool), False)
