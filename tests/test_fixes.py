@@ -44,6 +44,305 @@ def folded_face():
     return verts, tris, k
 
 
+# -- one prism by hand -------------------------------------------------------------------------
+#
+# The face triangle a (0, 0, 0), b (1, 0, 0), c (0, 1, 0) (normal +z); pillars (outer minus
+# inner) (0, 0, 1), (1, 0, 2), (0, 0, 1) scaled by s. The inner triangle's normal is then
+# (s, 0, 1 - s): the inner corners' sines are (1 - s) / N, (2 - s) / (sqrt 5 N), (1 - s) / N
+# with N = sqrt(s^2 + (1 - s)^2); the outer ones 1, 2 / sqrt 5, 1 whatever s.
+
+TRIANGLE = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+PILLARS = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 2.0], [0.0, 0.0, 1.0]])
+ONE = np.array([[0, 1, 2]])
+
+
+def hand_sines(s):
+    n = np.hypot(s, 1 - s)
+    r5 = np.sqrt(5.0)
+    return np.array([1.0, 2 / r5, 1.0, (1 - s) / n, (2 - s) / (r5 * n), (1 - s) / n])
+
+
+def test_relative_jacobians_are_the_sines_of_the_pillars_by_hand():
+    fx = core.fixes
+    for s in (0.25, 0.5, 0.9, 1.5):
+        j = fx.relative_jacobians(TRIANGLE, TRIANGLE - s * PILLARS, ONE)
+        np.testing.assert_allclose(j, [hand_sines(s)], rtol=1e-12, atol=1e-15)
+    # the same for millimetres far from the origin: sines have no unit
+    far = 1e-3 * TRIANGLE + [3.0, -2.0, 1.0]
+    j = fx.relative_jacobians(far, far - 1e-3 * 0.25 * PILLARS, ONE)
+    np.testing.assert_allclose(j, [hand_sines(0.25)], rtol=1e-8)
+    # a zero-length pillar has no angle: 0, not nan
+    flat = TRIANGLE - 0.5 * PILLARS
+    flat[0] = TRIANGLE[0]
+    assert (fx.relative_jacobians(TRIANGLE, flat, ONE)[0, [0, 3]] == 0.0).all()
+    assert not fx._improper(TRIANGLE, TRIANGLE - 0.9 * PILLARS, ONE).any()
+    assert fx._improper(TRIANGLE, TRIANGLE - 1.0 * PILLARS, ONE).all()  # the inner normal lies flat
+    assert fx._improper(TRIANGLE, flat, ONE).all()
+
+
+def test_a_prism_whose_mid_layer_inverts_is_improper():
+    """The inner triangle the face's scaled by -3 along x and -0.2 along y: both triangles
+    face +z, every corner proper, yet the triangle half way down the pillars is the face's
+    scaled by -1 and 0.4, facing -z: the mass-spring model's two layers would invert."""
+    fx = core.fixes
+    inner = TRIANGLE * [-3.0, -0.2, 1.0] + [0.0, 0.0, -3.0]
+    j = fx.relative_jacobians(TRIANGLE, inner, ONE)
+    assert (j > 0.5).all()
+    assert core.prisms.inverted_prisms(TRIANGLE, inner, ONE).sum() == 0
+    assert fx._improper(TRIANGLE, inner, ONE).all()
+    mid = TRIANGLE + 0.5 * (inner - TRIANGLE)
+    assert (fx.relative_jacobians(TRIANGLE, mid, ONE)[:, 3:] < 0).all()
+    # scaled by -0.5 and -0.2: the middle layer by 0.25 and 0.4, proper again
+    inner = TRIANGLE * [-0.5, -0.2, 1.0] + [0.0, 0.0, -3.0]
+    assert not fx._improper(TRIANGLE, inner, ONE).any()
+
+
+def test_scaling_stops_where_the_inner_corner_reaches_the_margin():
+    """At s = 1 the inner normal lies in the face's plane (a corner 0: inverted). The
+    largest s whose inner corners keep a sine of MARGIN = 1e-3: (1 - s) / N = m, so
+    u = 1 - s = (m sqrt(1 - m^2) - m^2) / (1 - 2 m^2)."""
+    fx = core.fixes
+    m = 1e-3
+    best = 1 - (m * np.sqrt(1 - m * m) - m * m) / (1 - 2 * m * m)
+    assert hand_sines(best)[3] == pytest.approx(m, rel=1e-9)
+    fix = fx.fix_by_scaling(TRIANGLE, TRIANGLE - PILLARS, ONE)
+    assert 0 < best - fix.scale < 1e-9  # 30 halvings of [0.95, 1]: 5e-11
+    assert (fix.before, fix.after, fix.unfixable) == (1, 0, 0)
+    lengths = np.linalg.norm(PILLARS, axis=1)
+    assert fix.mean_before == pytest.approx(lengths.mean(), rel=1e-12)
+    assert fix.mean_after == pytest.approx(fix.scale * lengths.mean(), rel=1e-12)
+    np.testing.assert_allclose(fix.inner, TRIANGLE - fix.scale * PILLARS, rtol=1e-12)
+    assert fix.summary == ("1 -> 0 inverted prisms, mean thickness 1412.02 -> 1410.61 mm "
+                           "(all thickness x0.999)")
+    # proper already: left as it is
+    fix = fx.fix_by_scaling(TRIANGLE, TRIANGLE - 0.5 * PILLARS, ONE)
+    assert fix.scale == 1.0 and fix.before == 0 and fix.after == 0
+    np.testing.assert_array_equal(fix.inner, TRIANGLE - 0.5 * PILLARS)
+    # a pillar in the face's plane: no factor helps; 5% steps to 1e-3 and no further
+    flat = PILLARS.copy()
+    flat[0] = [1.0, 0.0, 0.0]
+    fix = fx.fix_by_scaling(TRIANGLE, TRIANGLE - flat, ONE)
+    g = 0.95
+    while g > 1e-3:
+        g *= 0.95
+    assert fix.scale == pytest.approx(g, rel=1e-12) and fix.after == 1
+
+
+def test_a_face_triangle_without_area_is_unfixable_and_left_out():
+    """A sliver's cross product against the squared extent of the face (3 m): below
+    1e-12 * 9 m^2 it cannot be fixed; a proper prism beside it is not scaled for it."""
+    fx = core.fixes
+    outer = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2.0, 0, 0], [3.0, 0, 0],
+                      [2.5, 0, 0]])
+    tris = np.array([[0, 1, 2], [3, 4, 5]])
+    inner = outer - [0.0, 0.0, 0.5]
+    for height, unfixable in ((7e-12, True), (1.3e-11, False)):
+        outer[5, 1] = height  # twice the area: 1 m times the height
+        assert list(fx._unfixable(outer, inner, tris)) == [False, unfixable]
+    outer[5, 1] = 0.0
+    fix = fx.fix_by_scaling(outer, inner, tris)
+    assert fix.unfixable == 1 and fix.scale == 1.0 and fix.before == 1
+    assert "1 cannot be fixed by moving inner points" in fix.summary
+    local = fx.fix_locally(outer, inner, tris)
+    assert local.unfixable == 1 and local.before == 1 and local.turned == 0
+    np.testing.assert_array_equal(local.inner, inner)
+
+
+def test_summary_names_every_part_of_the_fix():
+    fx = core.fixes
+    fix = fx.Fix(np.zeros((1, 3)), 12, 0, 0.0102, 0.0101, turned=7, off_wall=3,
+                 off_wall_median=0.00042, off_wall_max=0.0013, shortened=2, shortened_by=0.15)
+    assert fix.summary == (
+        "12 -> 0 inverted prisms, mean thickness 10.20 -> 10.10 mm; 7 pillars turned, 3 of "
+        "their inner points kept off the exo-surface to keep their thickness (0.4 mm median, "
+        "1.3 mm at most); 2 pillars shortened as a last resort, by 15% on average")
+    assert fx.Fix(np.zeros((1, 3)), 0, 0, 0.01, 0.01, turned=4).summary == \
+        "0 -> 0 inverted prisms, mean thickness 10.00 -> 10.00 mm; 4 pillars turned"
+
+
+def test_pillars_between_turn_along_the_great_circle_at_a_linear_length():
+    fx = core.fixes
+    outer = np.zeros((3, 3))
+    q = np.array([[0.0, 0.0, -1.0]] * 3)  # pillars +z, 1 long
+    goal = np.array([[-2.0, 0.0, 0.0]] * 3)  # pillars +x, 2 long
+    t = np.array([0.25, 0.5, 0.0])
+    out = fx._pillars_between(outer, q, goal, t)
+    for k, (angle, length) in enumerate(((np.pi / 8, 1.25), (np.pi / 4, 1.5))):
+        np.testing.assert_allclose(outer[k] - out[k],
+                                   length * np.array([np.sin(angle), 0, np.cos(angle)]),
+                                   atol=1e-15)
+    np.testing.assert_array_equal(out[2], q[2])
+    np.testing.assert_array_equal(fx._pillars_between(outer, q, goal, np.zeros(3)), q)
+    # parallel pillars: the length alone moves
+    out = fx._pillars_between(outer, q, 3.0 * q, np.array([0.5, 1.0, 0.25]))
+    np.testing.assert_allclose(out[:, 2], [-2.0, -3.0, -1.5], atol=1e-15)
+    np.testing.assert_allclose(out[:, :2], 0.0, atol=1e-15)
+
+
+def test_move_toward_halves_its_steps_until_the_prism_stays_proper():
+    """Corner a's pillar turned in the x-z plane from 63 to 153 degrees off +z; its outer
+    corner's sine (cos of the angle) reaches MARGIN at acos(1e-3) = 89.94 degrees, the
+    inner and middle corners later (135, 117 degrees). Steps of t = 1, 1/2, 1/4 ...
+    (t below 1/64 dropped), four passes: 1/4, then 1/16 of the rest, then nothing fits:
+    63 + 90 (1/4 + 3/4 / 16) = 89.71875 degrees."""
+    fx = core.fixes
+
+    def pillar(deg):
+        r = np.radians(deg)
+        return np.array([np.sin(r), 0.0, np.cos(r)])
+
+    inner = TRIANGLE - [[0.0, 0, 0], [0, 0, 1], [0, 0, 1]]
+    start, goal = inner.copy(), inner.copy()
+    start[0], goal[0] = -pillar(63.0), -pillar(153.0)
+    movable = np.array([True, False, False])
+    q = fx.move_toward(TRIANGLE, start, goal, ONE, movable)
+    np.testing.assert_allclose(q[0], -pillar(89.71875), atol=1e-12)
+    np.testing.assert_array_equal(q[1:], start[1:])
+    # a goal that is proper is reached at once
+    goal[0] = -pillar(80.0)
+    np.testing.assert_allclose(fx.move_toward(TRIANGLE, start, goal, ONE, movable), goal,
+                               atol=1e-12)
+    # nothing movable: nothing moves
+    np.testing.assert_array_equal(fx.move_toward(TRIANGLE, start, goal, ONE, ~movable[[0, 0, 0]]),
+                                  start)
+
+
+def untangle_energy(monkeypatch, *args, **kw):
+    """untangle's objective as it hands it to L-BFGS, and untangle's answer."""
+    import scipy.optimize
+
+    real, seen = scipy.optimize.minimize, []
+
+    def spy(fun, x0, **options):
+        seen.append(fun)
+        return real(fun, x0, **options)
+
+    monkeypatch.setattr(scipy.optimize, "minimize", spy)
+    out = core.fixes.untangle(*args, **kw)
+    return seen[0], out
+
+
+def test_untangle_energy_is_the_barrier_plus_the_length_change_by_hand(monkeypatch):
+    """One prism, corner a free: weight * sum over the six corners of
+    max(0.05 - J / (|n_out| mean length), 0)^2 plus ((|pillar| - length) / length)^2, with
+    J the outer (inner) normal dotted with the corner's pillar; its gradient the energy's
+    (central differences)."""
+    fx = core.fixes
+    inner = TRIANGLE - PILLARS  # s = 1: the inner normal lies flat, the barrier pushes
+    length = np.array([1.2, np.sqrt(5.0), 1.0])
+    region = np.array([True, False, False])
+    energy, out = untangle_energy(monkeypatch, TRIANGLE, inner, ONE, length, region,
+                                  weight=2.0)
+    scale = 1.0 * length.mean()  # |n_out| = 1: the unit right triangle's twice area
+
+    def hand(qa):
+        q = inner.copy()
+        q[0] = qa
+        n_in = np.cross(q[1] - q[0], q[2] - q[0])
+        total = 0.0
+        for k in range(3):
+            w = TRIANGLE[k] - q[k]
+            total += 2.0 * max(0.05 - w[2] / scale, 0.0) ** 2
+            total += 2.0 * max(0.05 - n_in @ w / scale, 0.0) ** 2
+        return total + ((np.linalg.norm(q[0] - TRIANGLE[0]) - 1.2) / 1.2) ** 2
+
+    rng = np.random.default_rng(7)
+    points = [inner[0], inner[0] + [0.3, 0.0, 0.0], inner[0] + [0.0, -0.4, 0.6]]
+    points += [inner[0] + 0.3 * rng.normal(size=3) for _ in range(3)]
+    for x in points:
+        value, grad = energy(np.array(x, float))
+        assert value == pytest.approx(hand(x), rel=1e-12, abs=1e-15)
+        h = 1e-6
+        fd = [(hand(x + h * e) - hand(x - h * e)) / (2 * h) for e in np.eye(3)]
+        np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
+    assert hand(inner[0]) > 0.01  # the barrier is active at the start
+    # untangled: the prism proper, only corner a moved, near its length
+    assert (fx.relative_jacobians(TRIANGLE, out, ONE) > 0).all()
+    np.testing.assert_array_equal(out[1:], inner[1:])
+    assert abs(np.linalg.norm(out[0] - TRIANGLE[0]) / 1.2 - 1) < 0.1
+    assert energy(out[0])[0] < 0.1 * hand(inner[0])
+
+
+def test_untangle_moves_the_region_of_a_small_patch(monkeypatch):
+    """A flat patch (2 mm grid), the middle inner point pushed 8 mm aside under 5 mm
+    pillars: two prisms invert; the barrier's gradient over the prisms around the region
+    sums in the right places, and untangling rights them."""
+    fx = core.fixes
+    verts, tris = flat_face(n=5, half=0.004)
+    inner = verts - [0.0, 0.0, 0.005]
+    k = 2 * 5 + 2
+    inner[k, 0] += 0.008
+    length = np.linalg.norm(verts - inner, axis=1)
+    region = np.zeros(len(verts), bool)
+    region[tris[(tris == k).any(axis=1)].ravel()] = True
+    energy, out = untangle_energy(monkeypatch, verts, inner, tris, length, region)
+    x = inner[region].ravel()
+    value, grad = energy(x)
+    h = 1e-9
+    fd = np.array([(energy(x + h * e)[0] - energy(x - h * e)[0]) / (2 * h)
+                   for e in np.eye(len(x))])
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6 * np.abs(fd).max())
+    assert np.abs(grad).max() > 0
+    assert fx.inverted_prisms(verts, inner, tris).sum() == 2
+    assert fx.inverted_prisms(verts, out, tris).sum() == 0
+    np.testing.assert_array_equal(out[~region], inner[~region])
+
+
+@pytest.mark.bpy
+def test_the_wall_projects_and_casts_front_facing_rays_only():
+    from shapes import grid
+
+    x, y, t = grid(11, 11, -1.0, 1.0, -1.0, 1.0)
+    wall = wall_of(np.stack([x, y, np.zeros_like(x)], 1), t)  # z = 0, facing +z
+    points = np.array([[0.2, -0.3, 0.5], [0.1, 0.1, -0.02], [3.0, 0.5, 0.1]])
+    want = np.array([[0.2, -0.3, 0.0], [0.1, 0.1, 0.0], [1.0, 0.5, 0.0]])
+    np.testing.assert_allclose(wall.project(points), want, atol=1e-6)
+    near = wall.within(0.05)  # the first two within reach, the others searched in full
+    assert near.near == 0.05 and wall.near is None
+    np.testing.assert_allclose(near.project(points), want, atol=1e-6)
+    origins = np.array([[0.2, 0.2, 0.5], [0.2, 0.2, -0.5], [0.2, 0.2, 0.5]])
+    directions = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    hits, found = wall.cast(origins, directions)
+    assert list(found) == [True, False, False]  # the second meets the wall's back
+    np.testing.assert_allclose(hits[0], [0.2, 0.2, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(hits[1:], origins[1:])
+    # the point of the wall 2 from (0, 0, 1) nearest (0.3, 0, 0): (sqrt 3, 0, 0); twelve
+    # alternating projections onto wall and sphere come within 1.7 um of it (within 4.4 mm
+    # of (0, 0.75, 0), 1.25 from it, where the sphere meets the wall at a sharper angle)
+    far = wall_of(*plane_wall(size=10.0))
+    out = core.fixes.on_wall_at_length(np.array([[0.0, 0.0, 1.0]] * 2),
+                                       np.array([[0.3, 0.0, 0.0], [0.0, 0.4, 0.0]]),
+                                       np.array([2.0, 1.25]), far)
+    err = np.abs(out - [[np.sqrt(3.0), 0.0, 0.0], [0.0, 0.75, 0.0]]).max(axis=1)
+    assert 0.5e-6 < err[0] < 5e-6 and 0.003 < err[1] < 0.006
+
+
+@pytest.mark.bpy
+def test_one_crossed_pillar_of_a_small_patch_is_turned_back():
+    """A flat patch (2 mm grid) over a plane 5 mm below, one inner point 4 mm aside: two
+    prisms invert. Without the wall the pillars turn keeping their lengths exactly; with
+    it the inner points end on the wall."""
+    fx = core.fixes
+    verts, tris = flat_face(n=7, half=0.006)
+    inner = verts - [0.0, 0.0, 0.005]
+    k = 3 * 7 + 3
+    inner[k, 0] += 0.004
+    assert fx.inverted_prisms(verts, inner, tris).sum() == 2
+    fix = fx.fix_locally(verts, inner, tris)
+    assert (fix.before, fix.after, fix.turned, fix.shortened, fix.off_wall) == (2, 0, 4, 0, 0)
+    assert not fx._improper(verts, fix.inner, tris).any()
+    np.testing.assert_allclose(pillar_ratio(verts, inner, fix.inner), 1.0, atol=1e-12)
+    assert fix.mean_after == pytest.approx(fix.mean_before, rel=1e-12)
+    assert fix.summary == "2 -> 0 inverted prisms, mean thickness 5.03 -> 5.03 mm; " \
+                          "4 pillars turned"
+    moved = np.linalg.norm(fix.inner - inner, axis=1) > 1e-9
+    assert moved.sum() == 4 and moved[k]
+    on = fx.fix_locally(verts, inner, tris, wall_of(*plane_wall(z=0.005)))
+    assert on.after == 0 and on.turned > 4 and on.shortened == 0 and on.off_wall == 0
+    np.testing.assert_allclose(on.inner[:, 2], 0.005, atol=1e-6)
+    assert not fx._improper(verts, on.inner, tris).any()
+
+
 @pytest.mark.bpy
 @pytest.mark.data(MEDIAPIPE_OBJ)
 def test_closed_lips_keep_their_thickness(registered):
