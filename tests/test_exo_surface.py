@@ -30,6 +30,129 @@ def read_skull():
     return read_mesh(SKULL_OBJ, 0.015)  # 1/15 of real size, in millimetres
 
 
+# -- small maps by hand ---------------------------------------------------------------------------
+
+def test_neighbour_sums_wrap_around_theta_only():
+    exo = core.exo_surface
+    ones = np.ones((3, 4))
+    np.testing.assert_array_equal(exo._neighbour_sum(ones, False),
+                                  [[3, 5, 5, 3], [5, 8, 8, 5], [3, 5, 5, 3]])
+    np.testing.assert_array_equal(exo._neighbour_sum(ones, True),
+                                  [[5, 5, 5, 5], [8, 8, 8, 8], [5, 5, 5, 5]])
+    v = np.arange(12.0).reshape(3, 4)
+    s = exo._neighbour_sum(v, True)
+    # (0, 0): its row's 3 and 1 (wrapped), the next row's 7, 4, 5
+    assert s[0, 0] == 3 + 1 + 7 + 4 + 5 and s[1, 3] == 2 + 3 + 0 + 6 + 4 + 10 + 11 + 8
+    assert exo._neighbour_sum(v, False)[1, 3] == 2 + 3 + 6 + 10 + 11
+
+
+def test_fill_by_badness_least_bad_first_by_hand():
+    """Cells valued 1..15 (3 x 5, no wrap), the middle row's 2nd to 4th bad: the outer two
+    have one bad neighbour, so go first, each the mean of its seven valid ones (48 / 7,
+    64 / 7); the middle one, two bad neighbours, then the mean of all eight, 64 / 8."""
+    exo = core.exo_surface
+    r = np.arange(1.0, 16.0).reshape(3, 5)
+    bad = np.zeros((3, 5), bool)
+    bad[1, 1:4] = True
+    out = exo.fill_by_badness(r, bad, False)
+    assert out.dtype == np.float32 and bad.sum() == 3  # the caller's mask untouched
+    np.testing.assert_allclose(out[1, 1:4], [48 / 7, 8.0, 64 / 7], rtol=1e-6)
+    np.testing.assert_array_equal(out[~bad], r[~bad])
+    two = bad.copy()
+    two[1, 3] = False
+    np.testing.assert_allclose(exo.fill_by_badness(r, two, False)[1, 1:3], [48 / 7, 57 / 7],
+                               rtol=1e-6)
+    # wrapped: the first column takes from the last
+    edge = np.zeros((3, 5), bool)
+    edge[1, 0] = True
+    filled = exo.fill_by_badness(r, edge, True)
+    assert filled[1, 0] == pytest.approx((1 + 2 + 5 + 7 + 10 + 11 + 12 + 15) / 8, rel=1e-6)
+    filled = exo.fill_by_badness(r, edge, False)
+    assert filled[1, 0] == pytest.approx((1 + 2 + 7 + 11 + 12) / 5, rel=1e-6)
+    with pytest.raises(core.errors.FaceTissueError, match="every cell"):
+        exo.fill_by_badness(r, np.ones((3, 5), bool), True)
+
+
+def test_biharmonic_fill_across_the_seam():
+    """r = 80 mm + 10 mm sin(theta) on a full circle, 8 columns either side of the seam
+    bad: wrapped, the inpainting sees both sides and follows the sine."""
+    exo = core.exo_surface
+    theta = np.arange(64) * 2 * np.pi / 64
+    r = np.tile(0.08 + 0.01 * np.sin(theta), (16, 1))
+    bad = np.zeros(r.shape, bool)
+    bad[:, :4] = bad[:, -4:] = True
+    out = exo.fill_biharmonic(r, bad, True)
+    assert out.dtype == np.float32 and out.shape == r.shape
+    err = np.abs(out - r).max()
+    assert err < 2e-5  # measured
+    np.testing.assert_array_equal(out[~bad], r[~bad].astype(np.float32))
+    np.testing.assert_array_equal(exo.fill_biharmonic(r, np.zeros(r.shape, bool), True),
+                                  r.astype(np.float32))
+    with pytest.raises(core.errors.FaceTissueError, match="every cell"):
+        exo.fill_biharmonic(r, np.ones(r.shape, bool), True)
+
+
+def test_grid_mesh_by_hand():
+    """3 rows x 4 columns on a full circle: 2 x 2 x 4 quads' triangles and 2 x 4 fan
+    triangles to the axis at the ends, 14 vertices, every edge twice, all outward."""
+    hm, exo = core.heightmap, core.exo_surface
+    frame = hm.CylinderFrame((0.01, 0.02), (0.0, 2 * np.pi), (0.0, 0.2), (3, 4))
+    radius = np.full((3, 4), 0.05)
+    pts, tris = exo.grid_mesh(radius, frame)
+    assert pts.dtype == np.float32 and tris.dtype == np.int32
+    assert pts.shape == (14, 3) and tris.shape == (24, 3)
+    np.testing.assert_allclose(pts[:12], frame.points(radius).reshape(-1, 3), atol=1e-7)
+    np.testing.assert_allclose(pts[12:], [[0.01, 0.02, 0.0], [0.01, 0.02, 0.2]], atol=1e-7)
+    e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    _u, counts = np.unique(e, axis=0, return_counts=True)
+    assert (counts == 2).all()
+    p = pts.astype(np.float64)[tris]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    out = p.mean(axis=1) - [0.01, 0.02, 0.1]
+    assert (np.einsum("ij,ij->i", n, out) > 0).all()
+    assert (n[-8:-4, 2] < 0).all() and (n[-4:, 2] > 0).all()  # the bottom fan down, top up
+    # uncapped: the quads only; half a circle: no seam, one column of quads fewer
+    assert exo.grid_mesh(radius, frame, caps=False)[1].shape == (16, 3)
+    half = hm.CylinderFrame((0.0, 0.0), (0.0, np.pi), (0.0, 0.2), (3, 4))
+    pts, tris = exo.grid_mesh(radius, half)
+    assert pts.shape == (12, 3) and tris.shape == (12, 3)
+    # a cell dropped (kept out, or no radius): its triangles and its vertex go
+    keep = np.ones((3, 4), bool)
+    keep[1, 1] = False
+    for r, k in ((radius, keep), (np.where(keep, radius, 0.0), None)):
+        pts, tris = exo.grid_mesh(r, frame, k)
+        assert pts.shape == (13, 3) and tris.shape == (18, 3) and tris.max() == 12
+        dropped = frame.points(radius)[1, 1]
+        assert np.linalg.norm(pts - dropped, axis=1).min() > 0.01
+
+
+def test_exo_surface_fills_the_holes_rims_and_painted_cells_only_where_kept():
+    """A 80 mm cylinder with one cell of no hit: the fills give 80 mm everywhere; the
+    cells filled are the hole and its rim, plus what is painted, minus what is kept out."""
+    hm, exo = core.heightmap, core.exo_surface
+    frame = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (0.0, 0.126), (64, 128))
+    radius = np.full(frame.shape, 0.08, np.float32)
+    radius[30, 40] = 0.0
+    rims = hm.hole_rims(radius, frame)
+    assert rims.sum() == 25
+    for fill in exo.FILLS:
+        verts, tris, count = exo.exo_surface(radius, frame, fill)
+        assert count == 25 and len(verts) == 64 * 128 + 2 and len(tris) == 2 * 64 * 128
+        r = np.hypot(verts[:-2, 0], verts[:-2, 1])
+        np.testing.assert_allclose(r, 0.08, atol=1e-6)
+    painted = np.zeros(frame.shape, bool)
+    painted[10, 10:13] = True
+    painted[30, 40] = True  # already a hole
+    assert exo.exo_surface(radius, frame, "BADNESS", painted=painted)[2] == 28
+    keep = np.ones(frame.shape, bool)
+    keep[:, 39:] = False  # the hole and all its rim but column 38 kept out
+    verts, tris, count = exo.exo_surface(radius, frame, "BADNESS", painted=painted, keep=keep)
+    assert count == 3 + 5 and len(verts) == 64 * 39 + 2
+    np.testing.assert_allclose(np.hypot(verts[:-2, 0], verts[:-2, 1]), 0.08, atol=1e-6)
+    with pytest.raises(core.errors.FaceTissueError, match="unknown fill 'SMOOTH'"):
+        exo.exo_surface(radius, frame, "SMOOTH")
+
+
 def test_closed_exo_surface_over_the_holes(skull, phantom):
     exo = core.exo_surface
     v, f = skull

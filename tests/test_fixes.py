@@ -249,6 +249,8 @@ def test_untangle_energy_is_the_barrier_plus_the_length_change_by_hand(monkeypat
     rng = np.random.default_rng(7)
     points = [inner[0], inner[0] + [0.3, 0.0, 0.0], inner[0] + [0.0, -0.4, 0.6]]
     points += [inner[0] + 0.3 * rng.normal(size=3) for _ in range(3)]
+    # corner a's pillar near the face's plane, and through it: the outer corner's barrier
+    points += [np.array([0.3, 0.2, -0.02]), np.array([0.5, -0.3, 0.03])]
     for x in points:
         value, grad = energy(np.array(x, float))
         assert value == pytest.approx(hand(x), rel=1e-12, abs=1e-15)
@@ -341,6 +343,43 @@ def test_one_crossed_pillar_of_a_small_patch_is_turned_back():
     assert on.after == 0 and on.turned > 4 and on.shortened == 0 and on.off_wall == 0
     np.testing.assert_allclose(on.inner[:, 2], 0.005, atol=1e-6)
     assert not fx._improper(verts, on.inner, tris).any()
+
+
+
+def test_the_last_resort_shortens_by_10_percent_at_a_time(monkeypatch):
+    """The one prism at s = 1 with turning left out (it would right it): every pillar of
+    the inverted prism 10% shorter, once, and the prism is proper (s = 0.9 is below
+    0.999); not below ``shortest`` of its length: 0.95, or 0.9995 (below the margin still,
+    though not inverted)."""
+    fx = core.fixes
+    monkeypatch.setattr(fx, "turn_pillars", lambda outer, q, *args, **kw: q.copy())
+    lengths = np.linalg.norm(PILLARS, axis=1)
+    for shortest, factor, after in ((0.0, 0.9, 0), (0.95, 0.95, 0), (0.9995, 0.9995, 0)):
+        fix = fx.fix_locally(TRIANGLE, TRIANGLE - PILLARS, ONE, shortest=shortest)
+        np.testing.assert_allclose(fix.inner, TRIANGLE - factor * PILLARS, atol=1e-12)
+        assert (fix.before, fix.after, fix.shortened, fix.turned) == (1, after, 3, 0)
+        assert fix.shortened_by == pytest.approx(1 - factor, rel=1e-9)
+        assert fix.mean_after == pytest.approx(factor * lengths.mean(), rel=1e-12)
+        assert fix.unfixable == 0
+    assert fix.summary.endswith("; 3 pillars shortened as a last resort, by 0% on average")
+
+
+def test_turning_stops_growing_when_smoothing_helps_no_more(monkeypatch):
+    """A 21 x 21 patch (1 mm grid) whose middle vertex slid past its neighbour (a fold no
+    turning opens), its pillars tilted a little at random: with patience 2 the region
+    stops after a few rings, with 8 it spreads over most of the patch (untangle, which
+    would follow, left out)."""
+    fx = core.fixes
+    monkeypatch.setattr(fx, "untangle", lambda outer, q, *args, **kw: q)
+    verts, tris = flat_face(n=21, half=0.01)
+    verts[10 * 21 + 10] += [0.0015, 0.0, 0.0]
+    rng = np.random.default_rng(1)
+    d = np.c_[0.02 * rng.normal(size=(len(verts), 2)), np.ones(len(verts))]
+    inner = verts - 0.005 * d / np.linalg.norm(d, axis=1)[:, None]
+    topo = core.prisms.topology(tris, len(verts))
+    moved = {p: int((np.linalg.norm(fx.turn_pillars(verts, inner, tris, topo, patience=p)
+                                    - inner, axis=1) > 1e-12).sum()) for p in (2, 8)}
+    assert moved[2] < 50 and moved[8] > 200  # measured 37 and 277 of 441
 
 
 @pytest.mark.bpy

@@ -32,6 +32,248 @@ def phantom_case(phantom, phantom_import):
     return (sv[used], remap[front]), (wv * MM, wt)
 
 
+# -- small cases by hand --------------------------------------------------------------------------
+
+def test_topology_of_two_triangles_by_hand():
+    """Triangles 0 1 2 and 2 1 3 share the edge 1-2: five edges, four on the boundary in
+    their triangle's winding."""
+    topo = core.prisms.topology(np.array([[0, 1, 2], [2, 1, 3]]), 4)
+    np.testing.assert_array_equal(topo.rows, [0, 0, 1, 1, 2, 1, 2, 2, 3, 3])
+    np.testing.assert_array_equal(topo.cols, [1, 2, 2, 3, 3, 0, 0, 1, 1, 2])
+    np.testing.assert_array_equal(topo.edges, [[0, 1], [0, 2], [1, 2], [1, 3], [2, 3]])
+    np.testing.assert_array_equal(topo.boundary, [[0, 1], [1, 3], [2, 0], [3, 2]])
+    seed = core.prisms.seed_surface(np.eye(4)[:, :3], np.array([[0, 1, 2], [2, 1, 3]]))
+    np.testing.assert_array_equal(np.sort(seed.neighbours(1)), [0, 2, 3])
+    assert seed.n == 4 and seed.neighbour_pairs()[0] is seed.topology.rows
+
+
+def test_vertex_normals_weigh_each_triangle_by_its_angle():
+    """A cube's corner, outward toward -x -y -z, its x edge 2 long: at the origin three
+    right angles; at (0, 1, 0) atan(2) of the -z triangle and 45 degrees of the -x one."""
+    t = core.prisms
+    v = np.array([[0.0, 0, 0], [2, 0, 0], [0, 1, 0], [0, 0, 1], [5, 5, 5]])
+    tris = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 3]])
+    n = t.vertex_normals(v, tris)
+    np.testing.assert_allclose(n[0], -np.ones(3) / np.sqrt(3), atol=1e-15)
+    y = -(np.pi / 4 * np.array([1.0, 0, 0]) + np.arctan(2.0) * np.array([0, 0, 1.0]))
+    np.testing.assert_allclose(n[2], y / np.linalg.norm(y), atol=1e-15)
+    np.testing.assert_allclose(n[1], [0.0, -1 / np.sqrt(2), -1 / np.sqrt(2)], atol=1e-15)
+    np.testing.assert_array_equal(n[4], 0.0)  # a vertex of no triangle: no normal
+    # a triangle without area adds nothing, and its lone vertex gets no normal
+    v2 = np.concatenate([v, [[7.0, 7, 7], [8, 8, 8], [9, 9, 9]]])
+    n2 = t.vertex_normals(v2, np.concatenate([tris, [[5, 6, 7]]]))
+    np.testing.assert_allclose(n2[:5], n, atol=1e-15)
+    np.testing.assert_array_equal(n2[5:], 0.0)
+
+
+def book(alpha=60.0, beta=20.0, l1=1.0, l2=10.0):
+    """Two triangles hinged on the y axis at the origin, unit normals alpha degrees toward
+    +x and beta toward -x off +z, the second 10 times the first's area."""
+    a, b = np.radians(alpha), np.radians(beta)
+    v = np.array([[0.0, 0, 0], [0, 1, 0], l1 * np.array([np.cos(a), 0, -np.sin(a)]),
+                  l2 * np.array([-np.cos(b), 0, -np.sin(b)])])
+    n1, n2 = np.array([np.sin(a), 0, np.cos(a)]), np.array([-np.sin(b), 0, np.cos(b)])
+    return v, np.array([[0, 2, 1], [0, 1, 3]]), n1, n2
+
+
+def test_fan_fronts_of_a_hinge_aim_between_its_two_normals():
+    """The best pillar at the hinge halves the 80 degrees between the normals: 20 degrees
+    toward +x, cos 40 in front of both; the area-weighted normal leans to the large one."""
+    t = core.prisms
+    v, tris, n1, n2 = book()
+    margin, direction = t.fan_fronts(v, tris)
+    half = np.array([np.sin(np.radians(20)), 0, np.cos(np.radians(20))])
+    np.testing.assert_allclose(margin, [np.cos(np.radians(40))] * 2 + [1.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(direction, [half, half, n1, n2], atol=1e-12)
+    # good enough from the start: the area-weighted normal kept
+    start = 1.0 * n1 + 10.0 * n2
+    start /= np.linalg.norm(start)
+    enough = min(start @ n1, start @ n2)
+    assert enough < np.cos(np.radians(40)) - 0.1
+    margin, direction = t.fan_fronts(v, tris, enough=enough - 1e-9)
+    np.testing.assert_allclose(margin[:2], enough, atol=1e-12)
+    np.testing.assert_allclose(direction[0], start, atol=1e-12)
+    # a given start, already enough
+    up = np.tile([0.0, 0.0, 1.0], (4, 1))
+    margin, direction = t.fan_fronts(v, tris, up, 0.3)
+    np.testing.assert_allclose(margin, [np.cos(np.radians(60))] * 2 + [0.5, np.cos(0.349066)],
+                               atol=1e-6)
+    np.testing.assert_array_equal(direction, up)
+    # the large triangle skipped (a sliver): the small one's normal alone
+    margin, direction = t.fan_fronts(v, tris, skip=np.array([False, True]))
+    np.testing.assert_allclose(margin, 1.0, atol=1e-12)
+    np.testing.assert_allclose(direction[:3], [n1, n1, n1], atol=1e-12)
+    # only vertex 2 looked at: the others get 1
+    margin, direction = t.fan_fronts(v, tris, only=np.array([False, False, True, False]))
+    np.testing.assert_allclose(margin, 1.0, atol=1e-12)
+    np.testing.assert_allclose(direction[2], n1, atol=1e-12)
+    margin, _d = t.fan_fronts(v, tris, skip=np.array([False, True]),
+                              only=np.array([True, False, False, False]))
+    np.testing.assert_allclose(margin[0], 1.0, atol=1e-12)
+    # folded past upright (the normals 160 degrees apart the other way): -z in front of
+    # both by cos 80; folded flat (antiparallel normals): nothing in front of both
+    v, tris, _n1, _n2 = book(100.0, 100.0, 1.0, 1.0)
+    margin, direction = t.fan_fronts(v, tris)
+    assert margin[0] == pytest.approx(np.cos(np.radians(80)), abs=1e-9)
+    np.testing.assert_allclose(direction[0], [0.0, 0.0, -1.0], atol=1e-9)
+    v, tris, _n1, _n2 = book(90.0, 90.0, 1.0, 3.0)
+    margin, _d = t.fan_fronts(v, tris)
+    assert abs(margin[0]) < 1e-9
+
+
+def test_given_normals_win_where_they_exist():
+    t = core.prisms
+    verts, tris = flat_face(n=3, half=0.01)
+    given = np.zeros((9, 3))
+    given[0] = [0.0, 3.0, 4.0]  # made unit
+    given[4] = [0.0, 0.0, 2.0]
+    seed = t.seed_surface(verts, tris, normals=given)
+    np.testing.assert_allclose(seed.normals[0], [0.0, 0.6, 0.8], atol=1e-15)
+    np.testing.assert_allclose(seed.normals[1:], np.tile([0.0, 0, 1], (8, 1)), atol=1e-15)
+    assert seed.triangles.dtype == np.int64 and seed.vertices.dtype == np.float64
+
+
+def test_inward_faces_are_refused_past_half_their_vertices():
+    t = core.prisms
+    verts, tris = flat_face(n=3, half=0.01)
+    seed = t.seed_surface(verts, tris)
+    t.check_outward(seed, np.array([0.0, 0.0, -0.05]))  # all outward
+    t.check_outward(seed, np.array([0.0, 0.0, 0.01]))  # in the face's plane: none inward
+    with pytest.raises(core.errors.FaceTissueError, match="inward .* at 100% of its vertices"):
+        t.check_outward(seed, np.array([0.0, 0.0, 0.05]))
+    # a wall centre above 4 of 9 vertices (x < 0) and below the rest: 44% inward, accepted
+    tilted = seed.vertices.copy()
+    tilted[:, 2] += np.where(verts[:, 0] < 0, -0.02, 0.02)
+    seed4 = t.SeedSurface(tilted, seed.triangles, seed.normals, seed.topology)
+    t.check_outward(seed4, np.array([0.0, 0.0, 0.0]))
+    seed5 = t.SeedSurface(-tilted, seed.triangles, seed.normals, seed.topology)
+    with pytest.raises(core.errors.FaceTissueError, match="at 67% of its vertices"):
+        t.check_outward(seed5, np.array([0.0, 0.0, 0.0]))
+
+
+def test_weighted_fill_weights_by_hand():
+    """1 / distance times exp(-(angle / 30 degrees)^2); never below 1e-12, and coincident
+    vertices as 1 nm apart."""
+    t = core.prisms
+
+    def unit(deg):
+        r = np.radians(deg)
+        return [np.sin(r), 0.0, np.cos(r)]
+
+    v = np.array([[0.0, 0, 0], [0.002, 0, 0], [0, 0.001, 0], [1.0, 0, 0]])
+    normals = np.array([unit(0), unit(30), unit(60), unit(180)])
+    seed = t.SeedSurface(v, np.array([[0, 1, 2]]), normals, t.topology([[0, 1, 2]], 4))
+    rows, cols = np.array([0, 0, 1, 0, 1]), np.array([1, 2, 2, 3, 0])
+    w = t.fill_weights(seed, "WEIGHTED", rows, cols)
+    want = [np.exp(-1) / 0.002, np.exp(-4) / 0.001, np.exp(-1) / np.hypot(0.002, 0.001),
+            1e-12, np.exp(-1) / 0.002]
+    np.testing.assert_allclose(w, want, rtol=1e-12)
+    same = t.SeedSurface(np.r_[v[:3], v[:1]],
+                         seed.triangles, np.array([unit(0)] * 4), seed.topology)
+    assert t.fill_weights(same, "WEIGHTED", np.array([0]), np.array([3]))[0] == \
+        pytest.approx(1e9, rel=1e-12)
+    np.testing.assert_array_equal(t.fill_weights(seed, "UNIFORM", rows, cols), 1.0)
+    assert len(t.fill_weights(seed, "UNIFORM")) == len(seed.topology.rows)
+
+
+def test_fill_takes_the_least_bad_first_by_hand():
+    """A 3 x 3 grid valued by index, vertices 1, 2, 5 bad: 1 and 5 (two bad neighbours
+    each, two good) first from their good ones, 1 = (0 + 4) / 2, 5 = (4 + 8) / 2; then 2
+    (no good neighbour before) from them: (2 + 6) / 2."""
+    t = core.prisms
+    verts, tris = flat_face(n=3, half=0.01)
+    seed = t.seed_surface(verts, tris)
+    np.testing.assert_array_equal(np.sort(seed.neighbours(2)), [1, 5])
+    values = np.arange(9.0)
+    bad = np.isin(np.arange(9), [1, 2, 5])
+    out, unreached = t.fill_from_neighbours(seed, values, bad, "UNIFORM")
+    np.testing.assert_allclose(out, [0, 2, 4, 3, 4, 6, 6, 7, 8], atol=1e-15)
+    assert not unreached.any() and bad.sum() == 3  # the caller's mask untouched
+    # 4 bad as well: 0's corner ... 4 has 3 bad of 6 neighbours, 1 and 5 three of four
+    bad[4] = True
+    out, _u = t.fill_from_neighbours(seed, values, bad, "UNIFORM")
+    np.testing.assert_allclose(out[4], np.mean([0, 3, 7, 8]), atol=1e-15)
+    np.testing.assert_allclose(out[[1, 5]], [np.mean([0, out[4]]), np.mean([out[4], 8])],
+                               atol=1e-15)
+
+
+def test_rules_and_the_user_by_hand():
+    """Five vertices of a fan: a hit, a miss, the back of the wall, too thick, a problem;
+    the user's 3 mm on the miss; the rest filled."""
+    t = core.prisms
+    verts, tris = flat_face(n=3, half=0.01)
+    seed = t.seed_surface(verts, tris)
+    d = np.full(9, 0.01)
+    d[1], d[3] = np.inf, 0.02
+    back = np.zeros(9, bool)
+    back[2] = True
+    problem = np.zeros(9, bool)
+    problem[5] = True
+    user = np.zeros(9)
+    user[1], user[7] = 0.003, 0.05
+    th = t.thickness_from_rays(seed, t.RayHits(d, back), max_thickness=0.015,
+                               problem=problem, user=user, fill="UNIFORM")
+    assert list(th.reason) == [t.HIT, t.USER, t.BACK_FACING + t.FILLED, t.TOO_THICK + t.FILLED,
+                               t.HIT, t.PROBLEM + t.FILLED, t.HIT, t.USER, t.HIT]
+    assert th.capped == 1 and th.no_source == 0
+    np.testing.assert_allclose(th.values[[0, 1, 4, 6, 7, 8]],
+                               [0.01, 0.003, 0.01, 0.01, 0.015, 0.01], rtol=1e-12)
+    # 3 from its neighbours 0, 4, 6 and the user's capped 7: (3 x 10 + 15) / 4 mm
+    np.testing.assert_allclose(th.values[3], 0.01125, rtol=1e-12)
+    # no maximum: 3 is a hit, 7 the user's 50 mm uncapped
+    th = t.thickness_from_rays(seed, t.RayHits(d, back), user=user, fill="UNIFORM")
+    assert th.reason[3] == t.HIT and th.values[3] == 0.02 and th.capped == 0
+    assert th.values[7] == 0.05
+
+
+def test_tissue_summary_by_hand():
+    t = core.prisms
+    verts, tris = flat_face(n=3, half=0.01)
+    seed = t.seed_surface(verts, tris)
+    th = t.Thickness(np.array([0.0105, 0.012, 0.02, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01]),
+                     np.array([0, 11, 12, 0, 0, 0, 0, 0, 5]), no_source=0, capped=0)
+    model = t.Tissue(seed, th, verts, np.array([True, False] * 4))
+    assert model.summary == ("8 prisms, thickness 10.0-20.0 mm (mean 11.4), 2 of 9 vertices "
+                             "filled, 4 inverted")
+    th.no_source, th.capped = 3, 2
+    assert model.summary.endswith("4 inverted; 3 given the median (no neighbour to fill from)"
+                                  "; 2 user thicknesses capped at the maximum")
+
+
+def test_a_tissue_mesh_edited_out_of_its_layout_is_refused():
+    t = core.prisms
+    verts, tris = flat_face(n=3, half=0.01)
+    n, f = len(verts), len(tris)
+    loops, starts = t.tissue_polygons(n, tris)
+    points = np.concatenate([verts, verts - [0, 0, 0.01]])
+    outer, inner, tri = t.read_prisms(points, loops, starts, f)
+    np.testing.assert_array_equal(outer, verts)
+    np.testing.assert_array_equal(tri, tris)
+    # the inner triangles are the face's reversed, shifted by n; the sides' quads on the
+    # boundary edges, each skin, bone, bone, skin
+    np.testing.assert_array_equal(loops[3 * f:6 * f].reshape(-1, 3), tris[:, ::-1] + n)
+    sides = loops[6 * f:].reshape(-1, 4)
+    assert len(sides) == 8 and (sides[:, [1, 2]] - n == sides[:, [0, 3]]).all()
+    np.testing.assert_array_equal(starts[:2 * f], np.arange(0, 6 * f, 3))
+    err = core.errors.FaceTissueError
+    with pytest.raises(err, match="prism layout"):
+        t.read_prisms(points, loops, starts, 0)
+    with pytest.raises(err, match="prism layout"):
+        t.read_prisms(points, loops, starts[:2 * f - 1], f)
+    t.read_prisms(points, loops[:6 * f], starts[:2 * f], f)  # the sides may go
+    quad = np.insert(loops, 3, loops[0])  # the first face triangle made a quad
+    with pytest.raises(err, match="no longer triangles"):
+        t.read_prisms(points, quad, np.r_[starts[:1], starts[1:] + 1], f)
+    swapped = loops.copy()
+    swapped[3 * f] += 1  # an inner triangle no longer its face triangle's
+    with pytest.raises(err, match="no longer pair"):
+        t.read_prisms(points, swapped, starts, f)
+    beyond = loops.copy()
+    beyond[0] = n  # a face triangle with a bone vertex
+    with pytest.raises(err, match="no longer pair"):
+        t.read_prisms(points, beyond, starts, f)
+
+
 def test_thickness_matches_the_exact_ray_ellipsoid_distance(phantom, phantom_case):
     face, wall = phantom_case
     model = build(face, wall)
