@@ -96,6 +96,11 @@ def test_contours_cut_each_row_once_by_hand():
     seg2, row2 = hm.contours(v, two, frame, block_triangles=1)
     np.testing.assert_array_equal(row2, [0, 1, 0, 1])
     np.testing.assert_allclose(seg2, np.concatenate([seg, seg]), atol=1e-15)
+    # one row only cuts it: that one segment
+    one = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (0.5, 5.5), (3, 8))
+    seg, row = hm.contours(v, np.array([[0, 1, 2]]), one)
+    np.testing.assert_array_equal(row, [0])
+    np.testing.assert_allclose(seg, [[[0, 0.25], [0.5, 0]]], atol=1e-15)
     above = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (3.0, 4.0), (3, 8))
     seg, row = hm.contours(v, np.array([[0, 1, 2]]), above)
     assert seg.shape == (0, 2, 2) and row.shape == (0,)
@@ -320,6 +325,19 @@ def test_each_cell_holds_the_radius_its_own_ray_meets(theta_range):
     radius = hm.radial_map(v, tris, frame).astype(np.float64)
     truth = np.broadcast_to(ellipse_radius(frame.thetas()), radius.shape)
     # the chords of 720 segments lie within 1.3 um of the ellipse; float32 adds 5 nm
+    assert np.abs(radius - truth).max() < 1.5e-6
+
+
+def test_more_segments_than_one_block_holds():
+    """400 rows of the 720-face tube: 576,000 segments, past the 2^18 of one block of
+    rays; every cell still the radius of the ellipse at its theta."""
+    hm = core.heightmap
+    v, tris = elliptic_tube()
+    frame = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (0.001, 0.099), (400, 32))
+    seg, _row = hm.contours(v, tris, frame)
+    assert len(seg) == 400 * 1440 > 1 << 18  # two triangles per face of the tube
+    radius = hm.radial_map(v, tris, frame).astype(np.float64)
+    truth = np.broadcast_to(ellipse_radius(frame.thetas()), radius.shape)
     assert np.abs(radius - truth).max() < 1.5e-6
 
 

@@ -149,6 +149,10 @@ def test_inward_faces_are_refused_past_half_their_vertices():
     seed5 = t.SeedSurface(-tilted, seed.triangles, seed.normals, seed.topology)
     with pytest.raises(core.errors.FaceTissueError, match="at 67% of its vertices"):
         t.check_outward(seed5, np.array([0.0, 0.0, 0.0]))
+    # exactly half inward is not past half; a vertex of no triangle (no normal) has no say
+    v = np.array([[0.0, 0, 0.01], [1, 0, 0.01], [0, 1, -0.01], [1, 1, -0.01], [2, 2, -0.01]])
+    normals = np.array([[0.0, 0, 1]] * 4 + [[0.0, 0, 0]])
+    t.check_outward(t.SeedSurface(v, seed.triangles, normals, seed.topology), np.zeros(3))
 
 
 def test_weighted_fill_weights_by_hand():
