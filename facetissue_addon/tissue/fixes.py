@@ -215,6 +215,8 @@ def relax_on_wall(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, t
             break
         region[cols[region[rows]]] = True
         moving = region & (degree > 0) & on_wall
+        if not moving.any():  # no inner point of the region on the wall: grow it
+            continue
         edge = moving[rows]
         r_rows, r_cols = rows[edge], cols[edge]
         stale = 0
