@@ -69,6 +69,12 @@ def test_fill_by_badness_least_bad_first_by_hand():
     assert filled[1, 0] == pytest.approx((1 + 2 + 5 + 7 + 10 + 11 + 12 + 15) / 8, rel=1e-6)
     filled = exo.fill_by_badness(r, edge, False)
     assert filled[1, 0] == pytest.approx((1 + 2 + 7 + 11 + 12) / 5, rel=1e-6)
+    # squared (no cell the mean of its neighbours): valid cells of the same badness keep
+    # their values
+    sq = r ** 2
+    filled = exo.fill_by_badness(sq, edge, True)
+    assert filled[1, 0] == pytest.approx(669 / 8, rel=1e-6)
+    np.testing.assert_array_equal(filled[~edge], sq[~edge].astype(np.float32))
     with pytest.raises(core.errors.FaceTissueError, match="every cell"):
         exo.fill_by_badness(r, np.ones((3, 5), bool), True)
 
@@ -149,6 +155,16 @@ def test_exo_surface_fills_the_holes_rims_and_painted_cells_only_where_kept():
     verts, tris, count = exo.exo_surface(radius, frame, "BADNESS", painted=painted, keep=keep)
     assert count == 3 + 5 and len(verts) == 64 * 39 + 2
     np.testing.assert_allclose(np.hypot(verts[:-2, 0], verts[:-2, 1]), 0.08, atol=1e-6)
+    # each fill by its name: on a sine round the circle they differ in the hole
+    wavy = (0.08 + 0.01 * np.sin(frame.thetas()))[None, :] * np.ones((64, 1), np.float32)
+    wavy[30, 40] = 0.0
+    rims = hm.hole_rims(wavy, frame)
+    for name, fill in (("BIHARMONIC", exo.fill_biharmonic), ("BADNESS", exo.fill_by_badness)):
+        verts, _t, _c = exo.exo_surface(wavy, frame, name)
+        want = frame.points(fill(wavy, rims, True).astype(np.float64))[30, 40]
+        np.testing.assert_allclose(verts[30 * 128 + 40], want, atol=1e-7)
+    a = exo.fill_biharmonic(wavy, rims, True)[30, 40]
+    assert abs(a - exo.fill_by_badness(wavy, rims, True)[30, 40]) > 1e-6
     with pytest.raises(core.errors.FaceTissueError, match="unknown fill 'SMOOTH'"):
         exo.exo_surface(radius, frame, "SMOOTH")
 

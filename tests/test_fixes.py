@@ -140,6 +140,9 @@ def test_a_face_triangle_without_area_is_unfixable_and_left_out():
         outer[5, 1] = height  # twice the area: 1 m times the height
         assert list(fx._unfixable(outer, inner, tris)) == [False, unfixable]
     outer[5, 1] = 0.0
+    # a face that is one point has no extent to measure against: unfixable all the same
+    point = np.zeros((3, 3))
+    assert list(fx._unfixable(point, point - [0, 0, 1.0], ONE)) == [True]
     fix = fx.fix_by_scaling(outer, inner, tris)
     assert fix.unfixable == 1 and fix.scale == 1.0 and fix.before == 1
     assert "1 cannot be fixed by moving inner points" in fix.summary
@@ -354,8 +357,9 @@ def test_the_last_resort_shortens_by_10_percent_at_a_time(monkeypatch):
     fx = core.fixes
     monkeypatch.setattr(fx, "turn_pillars", lambda outer, q, *args, **kw: q.copy())
     lengths = np.linalg.norm(PILLARS, axis=1)
-    for shortest, factor, after in ((0.0, 0.9, 0), (0.95, 0.95, 0), (0.9995, 0.9995, 0)):
-        fix = fx.fix_locally(TRIANGLE, TRIANGLE - PILLARS, ONE, shortest=shortest)
+    for shortest, factor, after in ((None, 0.9, 0), (0.95, 0.95, 0), (0.9995, 0.9995, 0)):
+        kw = {} if shortest is None else {"shortest": shortest}  # by default down to 0
+        fix = fx.fix_locally(TRIANGLE, TRIANGLE - PILLARS, ONE, **kw)
         np.testing.assert_allclose(fix.inner, TRIANGLE - factor * PILLARS, atol=1e-12)
         assert (fix.before, fix.after, fix.shortened, fix.turned) == (1, after, 3, 0)
         assert fix.shortened_by == pytest.approx(1 - factor, rel=1e-9)
@@ -380,6 +384,85 @@ def test_turning_stops_growing_when_smoothing_helps_no_more(monkeypatch):
     moved = {p: int((np.linalg.norm(fx.turn_pillars(verts, inner, tris, topo, patience=p)
                                     - inner, axis=1) > 1e-12).sum()) for p in (2, 8)}
     assert moved[2] < 50 and moved[8] > 200  # measured 37 and 277 of 441
+
+
+
+def test_move_toward_takes_no_step_while_a_prism_it_checks_is_improper():
+    """Two separate prisms, a vertex of each movable: the first is improper whatever its
+    movable vertex does (another of its pillars lies in the face's plane). A step is
+    taken only when every prism around the movable points is proper: none is, nothing
+    moves; without the first prism the second's vertex goes all the way."""
+    fx = core.fixes
+    outer = np.concatenate([TRIANGLE, TRIANGLE + [5.0, 0.0, 0.0]])
+    tris = np.array([[0, 1, 2], [3, 4, 5]])
+    start = outer - [0.0, 0.0, 1.0]
+    start[1] = outer[1] - [1.0, 0.0, 0.0]  # in the plane: improper
+    goal = start.copy()
+    goal[0] += [0.1, 0.1, 0.0]
+    goal[3] = outer[3] - [0.3, 0.2, 1.0]
+    movable = np.array([True, False, False, True, False, False])
+    q = fx.move_toward(outer, start, goal, tris, movable)
+    np.testing.assert_array_equal(q, start)
+    q = fx.move_toward(outer, start, goal, tris[1:], movable)  # 0 then in no prism: free
+    np.testing.assert_allclose(q[[0, 3]], goal[[0, 3]], atol=1e-12)
+    np.testing.assert_array_equal(q[[1, 2, 4, 5]], start[[1, 2, 4, 5]])
+
+
+def test_turning_hands_what_is_left_to_untangle_over_wider_regions(monkeypatch):
+    """No smoothing rings (rings=0): the two crossed prisms of the small patch go straight
+    to untangle, here left out so they stay crossed: eight attempts, each over the
+    prisms' vertices grown 2, 3, ... 9 rings of edges, the barrier weighing 4^attempt."""
+    fx = core.fixes
+    calls = []
+
+    def stub(outer, q, triangles, length, region, weight=1.0):
+        calls.append((region.copy(), weight))
+        return q
+
+    monkeypatch.setattr(fx, "untangle", stub)
+    verts, tris = flat_face(n=7, half=0.006)
+    inner = verts - [0.0, 0.0, 0.005]
+    inner[3 * 7 + 3, 0] += 0.004
+    topo = core.prisms.topology(tris, len(verts))
+    bad = fx._improper(verts, inner, tris)
+    assert bad.sum() == 2
+    out = fx.turn_pillars(verts, inner, tris, topo, rings=0)
+    np.testing.assert_array_equal(out, inner)
+    edges = {tuple(sorted(e)) for t in tris.tolist() for e in ((t[0], t[1]), (t[1], t[2]),
+                                                                 (t[2], t[0]))}
+    region = set(tris[bad].ravel().tolist())
+    assert [w for _r, w in calls] == [4.0 ** a for a in range(8)]
+    for attempt, (got, _w) in enumerate(calls):
+        grown = set(region)
+        for _ in range(2 + attempt):
+            grown |= {b for a, b in edges if a in grown} | {a for a, b in edges if b in grown}
+        assert set(np.flatnonzero(got).tolist()) == grown, attempt
+    assert [int(r.sum()) for r, _w in calls][:4] == [30, 40, 45, 48]
+
+
+@pytest.mark.bpy
+def test_relaxing_on_the_wall_slides_a_crossed_inner_point_back():
+    """The small patch's crossed inner point lies on the wall (a plane 5 mm below): the
+    relaxation slides it and its neighbours along the wall until no prism is improper."""
+    fx = core.fixes
+    verts, tris = flat_face(n=7, half=0.006)
+    inner = verts - [0.0, 0.0, 0.005]
+    k = 3 * 7 + 3
+    inner[k, 0] += 0.004
+    topo = core.prisms.topology(tris, len(verts))
+    length = np.linalg.norm(verts - inner, axis=1)
+    wall = wall_of(*plane_wall(z=0.005))
+    on = np.ones(len(verts), bool)
+    q = fx.relax_on_wall(verts, inner, tris, topo, wall, on, length)
+    assert fx._improper(verts, inner, tris).sum() == 2 and not fx._improper(verts, q, tris).any()
+    np.testing.assert_allclose(q[:, 2], 0.005, atol=1e-6)
+    assert abs(q[k, 0]) < 0.001  # back under its vertex
+    # points not on the wall do not move: nothing can (this crashed: no inner point of
+    # the region on the wall left the Laplacian's sums as integers)
+    still = fx.relax_on_wall(verts, inner, tris, topo, wall, ~on, length)
+    np.testing.assert_array_equal(still, inner)
+    fix = fx.fix_locally(verts, inner, tris, wall, on_wall=~on)
+    assert fix.after == 0 and fix.turned == 4 and fix.off_wall == 0
 
 
 @pytest.mark.bpy
