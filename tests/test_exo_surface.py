@@ -90,7 +90,10 @@ def test_biharmonic_fill_across_the_seam():
     out = exo.fill_biharmonic(r, bad, True)
     assert out.dtype == np.float32 and out.shape == r.shape
     err = np.abs(out - r).max()
-    assert err < 2e-5  # measured
+    assert err < 3e-6  # measured 1.5 um
+    # unwrapped the seam is the map's edge: the fill there is 2 mm off (measured 2.05 mm;
+    # 1.77 with one column wrapped)
+    assert 0.0019 < np.abs(exo.fill_biharmonic(r, bad, False) - r).max() < 0.0022
     np.testing.assert_array_equal(out[~bad], r[~bad].astype(np.float32))
     np.testing.assert_array_equal(exo.fill_biharmonic(r, np.zeros(r.shape, bool), True),
                                   r.astype(np.float32))

@@ -201,6 +201,11 @@ def test_move_toward_halves_its_steps_until_the_prism_stays_proper():
     q = fx.move_toward(TRIANGLE, start, goal, ONE, movable)
     np.testing.assert_allclose(q[0], -pillar(89.71875), atol=1e-12)
     np.testing.assert_array_equal(q[1:], start[1:])
+    # from 62.5 degrees (90.5 to go) the margin is 30.3% of the way: 1/4, 1/16 of the
+    # rest, then 1/64 of the rest is too far and 1/128 below the smallest step
+    start[0] = -pillar(62.5)
+    q = fx.move_toward(TRIANGLE, start, goal, ONE, movable)
+    np.testing.assert_allclose(q[0], -pillar(62.5 + 90.5 * (1 / 4 + 3 / 4 / 16)), atol=1e-12)
     # a goal that is proper is reached at once
     goal[0] = -pillar(80.0)
     np.testing.assert_allclose(fx.move_toward(TRIANGLE, start, goal, ONE, movable), goal,
@@ -383,7 +388,9 @@ def test_turning_stops_growing_when_smoothing_helps_no_more(monkeypatch):
     topo = core.prisms.topology(tris, len(verts))
     moved = {p: int((np.linalg.norm(fx.turn_pillars(verts, inner, tris, topo, patience=p)
                                     - inner, axis=1) > 1e-12).sum()) for p in (2, 8)}
-    assert moved[2] < 50 and moved[8] > 200  # measured 37 and 277 of 441
+    # measured 37 and 277 of 441 (a ring more per step of patience: 14, 37, 62 ... 222,
+    # 277, 329)
+    assert 30 <= moved[2] <= 45 and 250 <= moved[8] <= 300
 
 
 

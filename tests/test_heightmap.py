@@ -193,6 +193,24 @@ def test_cavities_deeper_than_4_mm_and_holes_are_marked_and_grown_by_their_rims(
     assert not bad[:, 120:].any() and bad[28:37, 0:7].all() and not bad[28:37, 7].any()
 
 
+def test_a_cavity_is_what_a_30_mm_disc_cannot_reach_into():
+    """Pits 10 mm deep on the 80 mm cylinder (cells 3.9 by 2 mm; the 30 mm disc 8 columns
+    by 15 rows): 10 mm by 78 mm and 60 by 20 mm are too narrow for it, every cell marked;
+    in one 40 by 47 mm it fits, and the middle is skin-deep bone, not a cavity (its
+    corners, out of the disc's reach, are)."""
+    hm = core.heightmap
+    frame = map_frame()
+    radius = np.full(frame.shape, 0.08)
+    pits = {"low": (slice(4, 9), slice(10, 30)), "tall": (slice(20, 50), slice(40, 45)),
+            "wide": (slice(30, 50), slice(70, 82))}
+    for rows, cols in pits.values():
+        radius[rows, cols] -= 0.01
+    bad = hm.suggest_bad_cells(radius, frame)
+    assert bad[pits["low"]].all() and bad[pits["tall"]].all()
+    assert not bad[38:42, 74:78].any() and bad[30, 70] and bad[49, 81]
+    assert not bad[:, 90:].any() and not bad[56:, :].any()
+
+
 def test_the_least_shadowed_axis_is_the_circles_centre():
     """A round tube (radius 80 mm, z 0..0.1) and a small flat triangle off to x = 130 mm
     at z = 0.5: within the tube's heights the box is the tube's, its centre seen

@@ -121,6 +121,44 @@ def test_fan_fronts_of_a_hinge_aim_between_its_two_normals():
     assert abs(margin[0]) < 1e-9
 
 
+def min_norm_point(n):
+    """The point of the triangle of three vectors nearest the origin: inside, on an
+    edge or a corner, whichever is nearest of those that exist."""
+    candidates = list(n)
+    w = np.linalg.solve(n @ n.T, np.ones(3))
+    if (w > 0).all():
+        candidates.append((w / w.sum()) @ n)
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        a, b = n[i], n[j]
+        s = np.clip(-(a @ (b - a)) / ((b - a) @ (b - a)), 0.0, 1.0)
+        candidates.append(a + s * (b - a))
+    return min(candidates, key=np.linalg.norm)
+
+
+def test_fan_fronts_of_an_uneven_pyramid_converge_on_the_best_direction():
+    """An apex over three base points at 0, 100 and 230 degrees (radii 1, 2, 0.5): the
+    best pillar is along the point of its normals' hull nearest the origin, in front of
+    all three by that point's length (0.4301); 24 Frank-Wolfe steps come within 5e-5,
+    8 steps short by 0.0075."""
+    t = core.prisms
+    ang, rad = np.radians([0.0, 100.0, 230.0]), np.array([1.0, 2.0, 0.5])
+    v = np.r_[[[0.0, 0.0, 1.0]], np.c_[rad * np.cos(ang), rad * np.sin(ang), np.zeros(3)]]
+    tris = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1]])
+    p = v[tris]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    best = min_norm_point(n)
+    margin, direction = t.fan_fronts(v, tris)
+    gap = np.linalg.norm(best) - margin[0]
+    assert 2e-5 < gap < 1e-4
+    assert margin[0] == pytest.approx((n @ direction[0]).min(), abs=1e-12)
+    np.testing.assert_allclose(direction[0], best / np.linalg.norm(best), atol=2e-4)
+    short = np.linalg.norm(best) - t.fan_fronts(v, tris, iterations=8)[0][0]
+    assert 0.005 < short < 0.01
+    # enough asked for: the search stops there, as soon as it is reached
+    assert 0.40 <= t.fan_fronts(v, tris, enough=0.40)[0][0] < 0.42
+
+
 def test_given_normals_win_where_they_exist():
     t = core.prisms
     verts, tris = flat_face(n=3, half=0.01)
