@@ -77,6 +77,12 @@ def test_fill_by_badness_least_bad_first_by_hand():
     np.testing.assert_array_equal(filled[~edge], sq[~edge].astype(np.float32))
     with pytest.raises(core.errors.FaceTissueError, match="every cell"):
         exo.fill_by_badness(r, np.ones((3, 5), bool), True)
+    # one valid cell in a corner: its three neighbours (one valid neighbour each) first,
+    # then the rest from them: the corner's value everywhere
+    corner = np.ones((3, 3), bool)
+    corner[0, 0] = False
+    np.testing.assert_allclose(exo.fill_by_badness(np.full((3, 3), 0.07), corner, False),
+                               0.07, rtol=1e-6)
 
 
 def test_biharmonic_fill_across_the_seam():

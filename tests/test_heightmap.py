@@ -193,6 +193,24 @@ def test_cavities_deeper_than_4_mm_and_holes_are_marked_and_grown_by_their_rims(
     assert not bad[:, 120:].any() and bad[28:37, 0:7].all() and not bad[28:37, 7].any()
 
 
+def test_cells_are_sized_by_the_radius_of_the_cells_hit():
+    """Most of the map without a hit (rows 0..39 of 64): the cell width is still taken at
+    the median radius of the cells hit (80 mm: 3.9 by 2 mm cells), so the 3 mm rim is two
+    cells, as is the 30 mm disc's reach."""
+    from scipy import ndimage
+
+    hm = core.heightmap
+    frame = map_frame()
+    radius = np.full(frame.shape, 0.08)
+    radius[:40] = 0.0
+    rims = hm.hole_rims(radius, frame)
+    want = ndimage.binary_dilation(radius <= 0, np.ones((3, 3), bool), iterations=2)
+    np.testing.assert_array_equal(rims, want)
+    assert rims[41].all() and not rims[42].any()
+    bad = hm.suggest_bad_cells(radius, frame)
+    assert bad[:42].all() and not bad[42:].any()
+
+
 def test_a_cavity_is_what_a_30_mm_disc_cannot_reach_into():
     """Pits 10 mm deep on the 80 mm cylinder (cells 3.9 by 2 mm; the 30 mm disc 8 columns
     by 15 rows): 10 mm by 78 mm and 60 by 20 mm are too narrow for it, every cell marked;
