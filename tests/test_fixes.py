@@ -80,6 +80,17 @@ def test_relative_jacobians_are_the_sines_of_the_pillars_by_hand():
     assert fx._improper(TRIANGLE, flat, ONE).all()
 
 
+def test_face_normals_and_pillar_lengths_by_hand():
+    fx = core.fixes
+    tilted = np.array([[0.0, 0, 0], [2, 0, 0], [0, 3, 4.0]])  # (2, 0, 0) x (0, 3, 4)
+    np.testing.assert_allclose(fx._face_normals(np.r_[TRIANGLE, tilted],
+                                                np.array([[0, 1, 2], [3, 4, 5], [5, 4, 3]])),
+                               [[0, 0, 1], [0, -0.8, 0.6], [0, 0.8, -0.6]], atol=1e-15)
+    np.testing.assert_array_equal(fx._face_normals(np.zeros((3, 3)), ONE), 0.0)
+    np.testing.assert_allclose(fx._pillar_lengths(TRIANGLE, TRIANGLE - PILLARS),
+                               [1.0, np.sqrt(5.0), 1.0], rtol=1e-15)
+
+
 def test_a_prism_whose_mid_layer_inverts_is_improper():
     """The inner triangle the face's scaled by -3 along x and -0.2 along y: both triangles
     face +z, every corner proper, yet the triangle half way down the pillars is the face's

@@ -207,6 +207,7 @@ def test_cells_are_sized_by_the_radius_of_the_cells_hit():
     want = ndimage.binary_dilation(radius <= 0, np.ones((3, 3), bool), iterations=2)
     np.testing.assert_array_equal(rims, want)
     assert rims[41].all() and not rims[42].any()
+    assert hm.hole_rims(np.zeros(frame.shape), frame).all()  # no hit at all: all holes
     bad = hm.suggest_bad_cells(radius, frame)
     assert bad[:42].all() and not bad[42:].any()
 
@@ -253,9 +254,9 @@ def test_the_least_shadowed_axis_is_the_circles_centre():
 
 def test_cylinder_uv_moves_a_polygon_across_the_seam_past_1():
     hm = core.heightmap
-    frame = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (0.0, 0.1), (5, 36))
+    frame = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (0.02, 0.12), (5, 36))
     theta = np.radians([350.0, 10.0, 10.0, 100.0, 120.0])
-    z = np.array([0.0, 0.0, 0.1, 0.05, 0.05])
+    z = np.array([0.02, 0.02, 0.12, 0.07, 0.07])
     points = np.c_[np.sin(theta), -np.cos(theta), z]
     uv = hm.cylinder_uv(points, np.array([0, 0, 0, 1, 1]), frame)
     np.testing.assert_allclose(uv[:, 0], [350 / 360 + 1 / 72, 10 / 360 + 1 / 72 + 1.0,

@@ -64,6 +64,10 @@ def test_vertex_normals_weigh_each_triangle_by_its_angle():
     n2 = t.vertex_normals(v2, np.concatenate([tris, [[5, 6, 7]]]))
     np.testing.assert_allclose(n2[:5], n, atol=1e-15)
     np.testing.assert_array_equal(n2[5:], 0.0)
+    # nor one hanging off the corner (collinear with the origin): the corner's stays
+    v3 = np.concatenate([v, [[-1.0, -1, -1], [-2, -2, -2]]])
+    n3 = t.vertex_normals(v3, np.concatenate([tris, [[0, 5, 6]]]))
+    np.testing.assert_allclose(n3[:5], n, atol=1e-15)
 
 
 def book(alpha=60.0, beta=20.0, l1=1.0, l2=10.0):
