@@ -113,6 +113,8 @@ def run_mutant(source_rel: str, code: str, tests: list[str], timeout: float) -> 
         shutil.copytree(ROOT, dst, symlinks=True, ignore=shutil.ignore_patterns(
             ".git", "dist", "wheels", "__pycache__", "demo", "docs", ".pytest_cache"))
         (dst / source_rel).write_text(code)
+        if (ROOT.parent / "shared").exists():  # the real-data tests find ../shared/data
+            (pathlib.Path(tmp) / "shared").symlink_to(ROOT.parent / "shared")
         env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
         try:
             r = subprocess.run([str(ROOT / ".venv" / "bin" / "python"), "-m", "pytest", "-x",
