@@ -259,3 +259,257 @@ def test_unmatched_vertices_move_no_farther_than_their_matched_neighbours():
     assert held == 19 and moved.max() <= 1.25e-3 + 1e-12
     np.testing.assert_array_equal(out[matched], x[matched])
     assert ad.bounded_drift(x0, x, np.ones(n, bool), edges)[1] == 0
+
+
+# -- issue 18: the parts on tiny inputs with answers by hand -------------------------------
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(stiffness=()), "one or more positive"),
+    (dict(stiffness=(1.0, float("nan"))), "one or more positive"),
+    (dict(stiffness=(2.0, 0.0)), "one or more positive"),
+    (dict(iterations=0), "iterations must be 1 or more, not 0"),
+    (dict(landmark_weight=-0.5), "landmark weight must be 0 or more, not -0.5"),
+    (dict(metres_per_unit=float("nan")), "metres per unit"),
+    (dict(metres_per_unit=-1.0), "metres per unit must be positive, not -1.0"),
+])
+def test_bad_settings_are_refused(kw, match):
+    with pytest.raises(core.errors.FaceTissueError, match=match):
+        core.adaptation.Settings(**kw).check()
+
+
+def test_the_default_settings_and_schedule():
+    """The schedule: 100 down to 0.1 in 7 geometric steps (a factor of sqrt(10) each);
+    3 rounds each, landmarks 10 times a match, 60 degrees, 5e-5 of the size, metres."""
+    ad = core.adaptation
+    s = ad.Settings()
+    s.check()
+    ad.Settings(iterations=1, landmark_weight=0.0, stiffness=(1e-9,)).check()
+    np.testing.assert_allclose(s.stiffness, 10.0 ** (2.0 - 0.5 * np.arange(7)), rtol=1e-12)
+    assert (s.iterations, s.landmark_weight, s.tolerance, s.metres_per_unit) == (3, 10.0, 5e-5,
+                                                                                 1.0)
+    assert s.max_angle == pytest.approx(np.pi / 3, abs=1e-15)
+    assert ad.REFERENCE_EDGE == 0.008  # metres: the schedule's values are for this edge
+    assert ad.schedule(5.0, 0.1, 1) == (5.0,)
+    for bad in ((1.0, 0.1, 0), (0.0, 0.1, 3), (1.0, 0.0, 3), (-1.0, 0.1, 3), (1.0, -0.1, 3)):
+        with pytest.raises(core.errors.FaceTissueError, match="positive start and end"):
+            ad.schedule(*bad)
+
+
+def test_the_summaries_read_by_hand():
+    ad = core.adaptation
+    before, after = ad.Distances(0.0031, 0.0045, 0.0102), ad.Distances(1e-5, 2.6e-5, 0.0001)
+    assert before.text() == "median 3.10 mm, 95% 4.50 mm, max 10.20 mm"
+    assert before.text(1.0, "m") == "median 0.00 m, 95% 0.00 m, max 0.01 m"
+    a = ad.Adaptation(np.zeros((1, 3)), np.zeros((1, 3)), before, after, 0.87, 12, 0,
+                      (0.9, 1.1))
+    assert a.summary() == ("distance to the target median 3.10 mm, 95% 4.50 mm, max 10.20 mm"
+                           " -> median 0.01 mm, 95% 0.03 mm, max 0.10 mm (12 rounds, 87% of "
+                           "the face matched)")
+    a.flipped, a.shares = 3, (0.25, 0.5)
+    assert a.summary().endswith("matched); matched on the scan 25%, on the CT skin 50%; "
+                                "3 triangles flipped")
+
+
+def test_the_umbrella_laplacian_inner_vertices_and_edge_ratios_by_hand():
+    ad = core.adaptation
+    # a path 0 - 1 - 2 and a vertex 3 of no edge
+    lap = ad.umbrella_laplacian(4, np.array([[0, 1], [1, 2]])).toarray()
+    np.testing.assert_array_equal(lap, [[1, -1, 0, 0], [-0.5, 1, -0.5, 0], [0, -1, 1, 0],
+                                        [0, 0, 0, 1]])
+    assert ad.umbrella_laplacian(0, np.zeros((0, 2), np.int64)).shape == (0, 0)
+    # a 3 x 3 grid and a vertex 9 of no triangle: the middle (4) is the only inner one
+    _x, _y, t = grid(3, 3, 0.0, 1.0, 0.0, 1.0)
+    np.testing.assert_array_equal(ad.inner_vertices(t, 10), np.arange(10) == 4)
+    before = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [1, 2, 0]], float)
+    after = np.array([[0, 0, 0], [3, 0, 0], [1, 1, 0], [1, 1, 0]], float)
+    ratio = ad.edge_ratios(before, after, np.array([[0, 1], [1, 2], [2, 3], [0, 2]]))
+    np.testing.assert_allclose(ratio, [3.0, np.sqrt(5) / 2, 0.0, np.sqrt(2) / np.sqrt(5)],
+                               rtol=1e-15)
+    moved = after.copy()
+    moved[3] = [1, 1, 1e-31]
+    assert ad.edge_ratios(before, moved, np.array([[2, 3]]))[0] == pytest.approx(0.1)
+
+
+def test_slivers_and_flipped_triangles_by_hand():
+    """Areas 1, 1, 1, 0.009 and 0.011 (times the same): below 1% of the median (1) the
+    sliver; a triangle turned over or flattened flips, one turned 89 degrees does not."""
+    ad = core.adaptation
+    v = np.array([[0, 0, 0], [2, 0, 0], [0, 1, 0], [0, 0.009, 0], [0, 0.011, 0]], float)
+    t = np.array([[0, 1, 2], [0, 1, 2], [0, 1, 2], [0, 1, 3], [0, 1, 4]])
+    np.testing.assert_array_equal(ad.slivers(v, t), [False, False, False, True, False])
+    after = v.copy()
+    after[2] = [0, -1, 0]  # triangles 0-2 turned over
+    tilted = np.array([[0, 0, 0], [2, 0, 0], [0, np.cos(np.radians(89)), np.sin(np.radians(89))]])
+    flat = np.array([[0, 0, 0], [2, 0, 0], [1, 0, 0], [0, -0.009, 0], [0, 0.011, 0]], float)
+    np.testing.assert_array_equal(ad.flipped_triangles(v, after, t), [1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(ad.flipped_triangles(v, flat, t), [1, 1, 1, 1, 0])
+    np.testing.assert_array_equal(ad.flipped_triangles(v, flat, t, skip_slivers=True),
+                                  [1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(ad.flipped_triangles(v[:3], tilted, t[:1]), [False])
+
+
+def test_a_step_that_would_flip_or_squash_goes_part_of_the_way():
+    """One triangle, its third corner asked to cross the first edge (mirrored, every edge
+    its length): halved, it would sit on the first corner; a quarter of the way, its edge
+    is half the generic one, just within 0.5 to 2. As a sliver (no orientation) it goes
+    all the way. A middle vertex asked to squash its edge to 0.2: halved, 0.6."""
+    ad = core.adaptation
+    x0 = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    tris = np.array([[0, 1, 2]])
+    topo = core.prisms.topology(tris, 3)
+    new = x0.copy()
+    new[2] = [0, -1, 0]
+    fronts = core.prisms.fan_fronts(x0, tris)[0]
+    got = ad._unfolded(x0, x0, new, tris, topo, np.zeros(1, bool), fronts)
+    np.testing.assert_array_equal(got, [[0, 0, 0], [1, 0, 0], [0, 0.5, 0]])
+    # the same triangle as a sliver, beside one that stays: all the way
+    x0 = np.r_[x0, [[0.5, -1.0, 0.0]]]
+    tris = np.array([[0, 1, 2], [0, 3, 1]])
+    new = np.r_[new, x0[3:]]
+    thin = np.array([True, False])
+    got = ad._unfolded(x0, x0, new, tris, core.prisms.topology(tris, 4), thin,
+                       core.prisms.fan_fronts(x0, tris, skip=thin)[0])
+    np.testing.assert_array_equal(got, new)
+    got = ad._unfolded(x0, x0, new, tris, core.prisms.topology(tris, 4), ~thin,
+                       core.prisms.fan_fronts(x0, tris, skip=~thin)[0])
+    np.testing.assert_array_equal(got[2], [0, 0.5, 0])
+    # a 3 x 3 grid, 1 apart: the middle moved 0.8 towards (2, 1)
+    gx, gy, gt = grid(3, 3, 0.0, 2.0, 0.0, 2.0)
+    g0 = np.stack([gx, gy, np.zeros(9)], axis=1)
+    gtopo = core.prisms.topology(gt, 9)
+    gfronts = core.prisms.fan_fronts(g0, gt)[0]
+    for shift, expect in ((0.5, 1.5), (0.8, 1.4), (0.99, 1.495)):
+        new = g0.copy()
+        new[4, 0] += shift
+        got = ad._unfolded(g0, g0, new, gt, gtopo, np.zeros(len(gt), bool), gfronts)
+        assert got[4, 0] == pytest.approx(expect, abs=1e-15)
+        np.testing.assert_array_equal(np.delete(got, 4, axis=0), np.delete(g0, 4, axis=0))
+    # a lift out of the plane that keeps every edge within range: all the way
+    new = g0.copy()
+    new[:, 2] = 0.1
+    np.testing.assert_array_equal(ad._unfolded(g0, g0, new, gt, gtopo, np.zeros(8, bool),
+                                               gfronts), new)
+    # 10 halvings at most (400 / 1024 = 0.39 fits; 800 / 1024 does not): then where it was
+    for shift, expect in ((400.0, 1.0 + 400.0 / 1024), (800.0, 1.0)):
+        new = g0.copy()
+        new[4, 0] += shift
+        got = ad._unfolded(g0, g0, new, gt, gtopo, np.zeros(len(gt), bool), gfronts)
+        assert got[4, 0] == pytest.approx(expect, abs=1e-12)
+
+
+def test_unmatched_drift_is_bound_by_the_matched_within_six_rings():
+    """A strip of 30: vertices 0-3 matched and moved 2 mm, 4-9 matched and still, 10-29
+    unmatched and moved 3 mm. 10-15 have still matched vertices within 6 edges: held
+    still; 16-29 have none: held to 1.25 x the largest matched move, 2.5 mm."""
+    ad = core.adaptation
+    n = 30
+    x0 = np.stack([np.arange(n) * 0.002, np.zeros(n), np.zeros(n)], axis=1)
+    edges = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
+    matched = np.arange(n) < 10
+    x = x0.copy()
+    x[:4, 2] = 0.002
+    x[10:] += [0.0, 0.0018, 0.0024]  # 3 mm
+    out, held = ad.bounded_drift(x0, x, matched, edges)
+    assert held == 20
+    np.testing.assert_array_equal(out[:10], x[:10])
+    np.testing.assert_array_equal(out[10:16], x0[10:16])
+    np.testing.assert_allclose(out[16:] - x0[16:], np.tile([0.0, 0.0015, 0.002], (14, 1)),
+                               atol=1e-15)
+    nothing = ad.bounded_drift(x0, x, np.zeros(n, bool), edges)
+    assert nothing[0] is x and nothing[1] == 0
+    # within the bound: as it was
+    x[10:, 1:] = [0.0, 0.0]
+    x[16:, 2] = 0.0025
+    out, held = ad.bounded_drift(x0, x, matched, edges)
+    assert held == 0 and out is x
+
+
+def test_a_flat_patch_over_a_plane_drops_onto_it_exactly():
+    """A patch 3 mm over a larger plane: every vertex matched, the translation bends
+    nothing, so the fit is the plane itself after one round; then each round moves
+    nothing and each stiffness stops after one (2 + 6 rounds). A vertex of no triangle
+    stays where it is."""
+    ad = core.adaptation
+    v, t = patch(9, 0.03)
+    v = np.concatenate([v + [0, 0, 0.003], [[0.5, 0.5, 0.5]]])  # and a loose vertex
+    target = patch(11, 0.05)
+    seen = []
+    a = core.progress.run(ad.adapt(v, t, ad.mesh_target(*target)), seen.append)
+    np.testing.assert_allclose(a.vertices[:-1], v[:-1] - [0, 0, 0.003], atol=1e-15)
+    np.testing.assert_array_equal(a.vertices[-1], [0.5, 0.5, 0.5])
+    assert a.rounds == 8 and a.matched == 1.0 and a.flipped == 0 and a.notes == []
+    assert a.before.median == pytest.approx(0.003, abs=1e-15) and a.after.max < 1e-15
+    assert a.edge_ratio == pytest.approx((1.0, 1.0), abs=1e-12)
+    np.testing.assert_allclose(a.normals[:-1], np.tile([0, 0, 1.0], (81, 1)), atol=1e-15)
+    fractions = [p.fraction for p in seen]
+    # a stiffness that stops early counts its rounds left as done
+    assert fractions == pytest.approx([k / 21 for k in (0, 1, 2, 4, 7, 10, 13, 16, 19)])
+    assert seen[1].message == "stiffness 100 (1 of 7), round 1"
+
+
+def test_the_reach_is_4_times_the_starts_90th_percentile_and_a_fifth_of_the_size():
+    """A patch 8.5 cm across (its diagonal 12 cm) 20 mm over a plane: within 4 x 20 mm,
+    and within a fifth of 12 cm (24 mm), so matched; 25 mm over it: beyond 24 mm."""
+    ad = core.adaptation
+    v, t = patch(5, 0.0425)
+    target = ad.mesh_target(*patch(11, 0.2))
+    one = ad.Settings(stiffness=(1.0,), iterations=1)
+    a = core.progress.run(ad.adapt(v + [0, 0, 0.02], t, target, one))
+    assert a.matched == 1.0 and a.after.max < 1e-12
+    with pytest.raises(core.errors.FaceTissueError, match="within 24 mm facing the same way"):
+        core.progress.run(ad.adapt(v + [0, 0, 0.025], t, target, one))
+    with pytest.raises(core.errors.FaceTissueError, match="names face vertex 25, but the face "
+                                                          "has 25 vertices"):
+        core.progress.run(ad.adapt(v, t, target, one, (np.array([3, 25]), np.zeros((2, 3)))))
+    with pytest.raises(core.errors.FaceTissueError, match="no polygons"):
+        core.progress.run(ad.adapt(v, np.zeros((0, 3), int), target))
+    with pytest.raises(core.errors.FaceTissueError, match="degenerate"):
+        core.progress.run(ad.adapt(np.zeros((25, 3)), t, target))
+
+
+def test_the_target_marks_its_edge_and_gives_smooth_normals():
+    ad = core.adaptation
+    v, t = patch(5, 0.02)  # 1 cm apart
+    near = ad.mesh_target(v, t)
+    points = np.array([[0.004, -0.003, 0.01], [0.013, 0.002, -0.02], [-0.001, 0.017, 0.0]])
+    m = near(points)
+    np.testing.assert_allclose(m.points, points * [1, 1, 0], atol=1e-15)
+    np.testing.assert_allclose(m.normals, np.tile([0, 0, 1.0], (3, 1)), atol=1e-15)
+    np.testing.assert_array_equal(m.on_boundary, [False, True, True])
+    assert m.second is None and m.pillar_normals is None
+
+
+def test_both_targets_pick_the_scan_unless_it_is_off_or_2_mm_farther():
+    ad = core.adaptation
+    p = np.zeros((4, 3))
+    up, side = np.array([0, 0, 1.0]), np.array([1.0, 0, 0])
+
+    def target(dist, normal, edge):
+        def nearest(points):
+            return ad.Match(points + np.c_[np.zeros((4, 2)), dist], np.tile(normal, (4, 1)),
+                            np.asarray(edge))
+        return nearest
+
+    # the scan: 1, 4, 1 and 3.5 mm off (the third on its edge); the skin 1.5 mm under all
+    scan = target(np.array([1.0, 4.0, 1.0, 3.5]) * MM, side, [False, False, True, False])
+    skin = target(np.array([-1.5, -1.5, -1.5, -2.5]) * MM, up, [False, False, False, True])
+    m = ad.both_targets(scan, skin)(p)
+    np.testing.assert_array_equal(m.second, [False, True, True, False])
+    np.testing.assert_allclose(m.points[:, 2], np.array([1.0, -1.5, -1.5, 3.5]) * MM)
+    np.testing.assert_array_equal(m.normals, [side, up, up, side])
+    np.testing.assert_array_equal(m.on_boundary, [False, False, False, False])
+    # the skin's normals for the pillars where it is within 2 mm
+    np.testing.assert_array_equal(m.pillar_normals, [up, up, up, side])
+    wide = ad.both_targets(scan, skin, gate=0.003)(p)
+    np.testing.assert_array_equal(wide.second, [False, False, True, False])
+    np.testing.assert_array_equal(wide.pillar_normals, [up, up, up, up])
+
+
+def test_the_annotations_resolve():
+    import inspect
+    import typing
+
+    ad = core.adaptation
+    for obj in vars(ad).values():
+        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == ad.__name__:
+            typing.get_type_hints(obj)

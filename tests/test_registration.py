@@ -274,3 +274,426 @@ def test_patch_normals_are_their_mean_planes():
     print(f"patch normals against the sphere's: {np.degrees(np.arccos(cos.min())):.3f} deg "
           "at most")
     assert cos.min() > np.cos(np.radians(1.0))
+
+
+# -- issue 18: the parts on tiny inputs with answers by hand ---------------------------------
+
+def test_the_rms_of_the_residuals_by_hand():
+    fit = core.registration.Fit(np.eye(4), np.array([3.0, 4.0, 0.0, 5.0]))
+    assert fit.rms == pytest.approx(np.sqrt(50.0 / 4), abs=1e-15)
+
+
+@pytest.mark.parametrize("case,match", [
+    ("two pairs", r"rigid registration needs at least 3 enabled pairs, found 2"),
+    ("affine three", r"affine registration needs at least 4 enabled pairs that are not all "
+                     r"in one plane, found 3"),
+    ("same face point", r"pairs 2 and 5 share one face point"),
+    ("same CT point", r"pairs 1 and 4 share one CT skin point"),
+    ("CT on a line", r"the CT skin points of the pairs lie on one line"),
+    ("CT in a plane", r"the CT skin points lie in one plane"),
+    ("flat shape", r"one face point and one CT point each"),
+    ("mismatch", r"one face point and one CT point each"),
+    ("affine mirror", r"mirrored \(or flattened\)"),
+])
+def test_pairs_are_refused_naming_what_is_wrong(face_points, case, match):
+    p = face_points[:6].copy()
+    q = apply(known_similarity(), p)
+    mode = "RIGID"
+    if case == "two pairs":
+        p, q = p[:2], q[:2]
+    elif case == "affine three":
+        p, q, mode = p[:3], q[:3], "AFFINE"
+    elif case == "same face point":
+        p[4] = p[1]
+    elif case == "same CT point":
+        q[3] = q[0]
+    elif case == "CT on a line":
+        q = np.outer(np.linspace(0, 1, 6), [1.0, 2.0, 3.0]) + 0.5
+    elif case == "CT in a plane":
+        q[:, 2], mode = 0.25, "AFFINE"
+    elif case == "flat shape":
+        p, q = p[:, :2], q[:, :2]
+    elif case == "mismatch":
+        q = q[:5]
+    elif case == "affine mirror":
+        q, mode = q * [1, 1, -1], "AFFINE"
+    with pytest.raises(core.errors.FaceTissueError, match=match):
+        core.registration.fit_transform(p, q, mode)
+
+
+def test_nearly_degenerate_pairs_are_kept_within_the_tolerances():
+    """Points 1e-7 of their spread apart, off a line or out of a plane by 1e-5 of it: kept
+    (the limits are 1e-9 and 1e-6); 1e-7 out of a plane: refused."""
+    reg = core.registration
+    rng = np.random.default_rng(4)
+    base = rng.normal(0, 0.05, (6, 3))
+    spread = np.ptp(base, axis=0).max()
+    close = base.copy()
+    close[5] = close[2] + [1e-7 * spread, 0, 0]
+    for mode in reg.MODES:
+        fit = reg.fit_transform(close, close + 0.01, mode)
+        np.testing.assert_allclose(fit.matrix[:3, 3], 0.01, atol=1e-9)
+    line = np.outer(np.linspace(-0.05, 0.05, 6), [1.0, 0.0, 0.0])
+    line[2, 1] = 1e-5 * 0.1 * 3
+    reg.fit_transform(line, line, "RIGID")
+    flat = base.copy()
+    flat[:, 2] = 0.0
+    flat[3, 2] = 3e-5 * spread
+    reg.fit_transform(flat, flat, "AFFINE")
+    flat[3, 2] = 1e-7 * spread
+    with pytest.raises(core.errors.FaceTissueError, match="face points lie in one plane"):
+        reg.fit_transform(flat, flat, "AFFINE")
+
+
+def test_mirrored_flat_pairs_fit_by_a_half_turn():
+    """Pairs in one plane, mirrored across it: a rotation (half a turn about an axis in the
+    plane) maps them exactly; only 3D pairs are refused as mirrored."""
+    reg = core.registration
+    p = np.random.default_rng(5).normal(0, 0.05, (7, 3))
+    p[:, 2] = 0.0
+    q = p * [-1, 1, 1] + [0.01, 0.02, 0.03]
+    for mode in ("RIGID", "SIMILARITY"):
+        fit = reg.fit_transform(p, q, mode)
+        assert fit.rms < 1e-12
+        r = fit.matrix[:3, :3]
+        np.testing.assert_allclose(r, np.diag([-1.0, 1.0, -1.0]), atol=1e-12)
+
+
+def test_similarity_and_rotation_parts():
+    reg = core.registration
+    sim = known_similarity()
+    s, b = reg.similarity_part(sim)
+    np.testing.assert_allclose(s, sim, atol=1e-12)
+    np.testing.assert_allclose(b, np.eye(3), atol=1e-12)
+    shear = np.eye(4)
+    shear[:3, :3] = rotation((1, 2, 3), 30) @ [[2.0, 0.5, 0.0], [0.0, 1.5, 0.2], [0.1, 0.0, 1.0]]
+    shear[:3, 3] = (0.1, 0.2, 0.3)
+    s, b = reg.similarity_part(shear)
+    scale = np.cbrt(np.linalg.det(shear[:3, :3]))
+    np.testing.assert_allclose(s[:3, :3] @ b, shear[:3, :3], atol=1e-12)
+    assert np.linalg.det(b) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(s[:3, :3].T @ s[:3, :3], scale ** 2 * np.eye(3), atol=1e-12)
+    assert np.linalg.det(s[:3, :3]) > 0 and (s[3] == [0, 0, 0, 1]).all()
+    np.testing.assert_array_equal(s[:3, 3], shear[:3, 3])
+    mirror = np.diag([-2.0, 2.0, 2.0, 1.0])
+    s, b = reg.similarity_part(mirror)
+    np.testing.assert_allclose(s[:3, :3] @ b, mirror[:3, :3], atol=1e-12)
+    assert np.linalg.det(s[:3, :3]) == pytest.approx(8.0) and np.linalg.det(b) == pytest.approx(
+        -1.0)
+    with pytest.raises(core.errors.FaceTissueError, match="flattens"):
+        reg.similarity_part(np.diag([1.0, 1.0, 0.0, 1.0]))
+    r = rotation((0.2, 1.0, -0.4), 70)
+    m = np.eye(4)
+    m[:3, :3] = r @ np.diag([2.0, 3.0, 0.5])
+    np.testing.assert_allclose(reg.rotation_part(m), r, atol=1e-12)
+
+
+def test_projection_onto_the_modes_freedom():
+    reg = core.registration
+    r = rotation((1, 1, 0), 25)
+    m = np.eye(4)
+    m[:3, :3] = r @ np.diag([1.0, 2.0, 3.0])
+    m[:3, 3] = (1, 2, 3)
+    assert reg._project(m, "AFFINE") is m
+    np.testing.assert_allclose(reg._project(m, "RIGID")[:3, :3], r, atol=1e-12)
+    np.testing.assert_allclose(reg._project(m, "SIMILARITY")[:3, :3], 2.0 * r, atol=1e-12)
+    np.testing.assert_allclose(reg._project(m, "SIMILARITY", (0.5, 1.5))[:3, :3], 1.5 * r,
+                               atol=1e-12)
+    np.testing.assert_allclose(reg._project(m, "SIMILARITY", (2.5, 4.0))[:3, :3], 2.5 * r,
+                               atol=1e-12)
+    np.testing.assert_array_equal(reg._project(m, "RIGID")[:3, 3], m[:3, 3])
+
+
+def _sphere_nearest(centre, radius):
+    def nearest(p):
+        d = p - centre
+        n = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return centre + radius * n, n
+    return nearest
+
+
+def _sphere_points(n=400, seed=6, radius=0.1):
+    u = np.random.default_rng(seed).normal(size=(n, 3))
+    u = u[u[:, 2] < 0.3 * np.linalg.norm(u, axis=1)]  # a cap, not the whole sphere
+    return radius * u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
+def test_icp_onto_a_plane_takes_one_step_in_every_mode():
+    """Points 3 mm over a plane: the first step is the 3 mm down (no turn, no scale: the
+    least norm of the plane's freedoms), the second moves nothing (2 rounds)."""
+    reg = core.registration
+    rng = np.random.default_rng(7)
+    pts = np.c_[rng.uniform(-0.05, 0.05, (50, 2)), np.full(50, 0.003)]
+
+    def plane(p):
+        return p * [1, 1, 0], np.tile([0.0, 0.0, 1.0], (len(p), 1))
+
+    for mode in reg.MODES:
+        r = reg.refine_icp(pts, np.eye(4), plane, mode)
+        expect = np.eye(4)
+        expect[2, 3] = -0.003
+        np.testing.assert_allclose(r.matrix, expect, atol=1e-15)
+        assert r.rms_before == pytest.approx(0.003, abs=1e-15) and r.rms_after < 1e-15
+        assert r.iterations == 2
+    with pytest.raises(core.errors.FaceTissueError, match="at least 6 face vertices, found 5"):
+        reg.refine_icp(pts[:5], np.eye(4), plane)
+    with pytest.raises(core.errors.FaceTissueError, match="unknown registration mode"):
+        reg.refine_icp(pts, np.eye(4), plane, "SHEAR")
+
+
+def test_icp_onto_a_sphere_in_each_mode():
+    """A cap of a sphere (radius 10 cm), off by 6 mm; 20% bigger; stretched 10% and
+    squeezed 5%; twice the size. Truth: the sphere: rigid maps the cap's centre onto the
+    sphere's, similarity also scales by 1 / 1.2 (and no less than 2/3 of the start's),
+    affine undoes the stretch up to a rotation."""
+    reg = core.registration
+    centre = np.array([0.01, -0.02, 0.03])
+    nearest = _sphere_nearest(centre, 0.1)
+    cap = _sphere_points()
+    off = np.array([0.002, -0.004, 0.004])
+    rigid = reg.refine_icp(cap + centre + off, np.eye(4), nearest, "RIGID")
+    np.testing.assert_allclose(apply(rigid.matrix, (centre + off)[None])[0], centre, atol=1e-9)
+    assert rigid.rms_after < 1e-9 and rigid.rms_before > 0.002
+    sim = reg.refine_icp(cap * 1.2 + centre, np.eye(4), nearest, "SIMILARITY")
+    assert np.cbrt(np.linalg.det(sim.matrix[:3, :3])) == pytest.approx(1 / 1.2, abs=1e-9)
+    np.testing.assert_allclose(apply(sim.matrix, centre[None])[0], centre, atol=1e-9)
+    big = reg.refine_icp(cap * 2.0 + centre, np.eye(4), nearest, "SIMILARITY")
+    assert np.cbrt(np.linalg.det(big.matrix[:3, :3])) == pytest.approx(2 / 3, abs=1e-12)
+    stretch = np.diag([1.1, 0.95, 1.0])
+    aff = reg.refine_icp(cap @ stretch + centre, np.eye(4), nearest, "AFFINE")
+    a = aff.matrix[:3, :3] @ stretch
+    np.testing.assert_allclose(a @ a.T, np.eye(3), atol=1e-8)
+    np.testing.assert_allclose(apply(aff.matrix, centre[None])[0], centre, atol=1e-9)
+    assert aff.rms_after < 1e-9
+
+
+def test_trimmed_matches_keep_the_best_80_percent_and_none_past_3_medians():
+    reg = core.registration
+    pts = np.zeros((10, 3))
+
+    def at(dist):
+        d = np.asarray(dist, float)
+        return lambda p: (p - np.c_[np.zeros((len(d), 2)), d], np.tile([0, 0, 1.0], (len(d), 1)))
+
+    _q, _n, dist, keep = reg.trimmed_matches(pts, at(np.arange(1.0, 11.0)))
+    np.testing.assert_allclose(dist, np.arange(1.0, 11.0))
+    np.testing.assert_array_equal(keep, np.arange(10) < 8)  # 1..8: at most the 80th percentile
+    assert reg.surface_rms(pts, at(np.arange(1.0, 11.0))) == pytest.approx(np.sqrt(204 / 8))
+    far = [1, 1, 1, 1, 1, 2, 3, 4.6, 50, 60]
+    _q, _n, _d, keep = reg.trimmed_matches(pts, at(far), trim=0.0)
+    np.testing.assert_array_equal(keep, [1, 1, 1, 1, 1, 1, 1, 0, 0, 0])  # 3 x the median 1.5
+    _q, _n, _d, keep = reg.trimmed_matches(pts, at(far), trim=0.5)
+    np.testing.assert_array_equal(keep, [1, 1, 1, 1, 1, 0, 0, 0, 0, 0])
+    # on the surface: the median is 0, kept up to 3e-12
+    _q, _n, _d, keep = reg.trimmed_matches(pts, at([0.0] * 8 + [2e-12, 4e-12]), trim=0.0)
+    np.testing.assert_array_equal(keep, [1] * 9 + [0])
+    r = reg.refine_icp(np.c_[np.zeros((10, 2)), np.arange(10.0)], np.eye(4),
+                       at(np.arange(1.0, 11.0)), iterations=0)
+    assert r.rms_before == r.rms_after == pytest.approx(np.sqrt(204 / 8)) and r.kept_fraction == 0.8
+
+
+def test_a_start_for_the_face_on_the_skins_front():
+    """The skin: 100 points, y = 0..99 (the face looks along -y): its tenth most anterior
+    part is y 0..9. The face's middle goes over that part's x and z, its tip level with
+    the skin's."""
+    reg = core.registration
+    k = np.arange(100.0)
+    skin = np.stack([k % 7, k, (k % 10) * 2.0], axis=1)
+    face = np.array([[1.0, 5.0, 3.0], [3.0, 8.0, 1.0], [2.0, 6.0, 8.0]])
+    t = reg.centred_start(face, skin)
+    front = skin[:10]
+    np.testing.assert_allclose(t, [front[:, 0].mean() - 2.0, 0.0 - 5.0, 9.0 - 4.0])
+    np.testing.assert_allclose(t, [24 / 10 - 2.0, -5.0, 5.0])  # x: 0..6, 0..2
+
+
+def test_in_place_is_half_the_points_within_3_mm_wherever_they_are():
+    """Far from the origin (the scan's frame is the CT's): the points' own distances to
+    the surface, not their positions, decide."""
+    reg = core.registration
+    base = np.array([1.5, -2.0, 0.7])
+    pts = base + np.c_[np.random.default_rng(8).uniform(-0.05, 0.05, (5, 2)), np.zeros(5)]
+    up = np.array([[0, 0, 1.0]])
+
+    def surface(heights):
+        h = np.asarray(heights)[:, None] * up
+        return lambda p: (p - h, np.tile(up, (len(p), 1)))
+
+    assert reg.in_place(pts, surface([0.001, 0.002, 0.0029, 0.004, 0.005]))
+    assert not reg.in_place(pts, surface([0.001, 0.002, 0.0031, 0.004, 0.005]))
+    assert reg.in_place(pts, surface([0.0, 0.0, 0.0, 0.04, 0.05]))
+    assert not reg.in_place(pts, surface([0.0, 0.0, 0.004, 0.04, 0.05]), tolerance=0.0035)
+    assert reg.in_place(pts, surface([0.0, 0.0, 0.004, 0.04, 0.05]), tolerance=0.0045)
+
+
+def test_samples_spread_through_the_array_and_vertex_normals_weigh_by_area():
+    reg = core.registration
+    np.testing.assert_array_equal(reg.sample(np.arange(10), 4), [0, 3, 6, 9])
+    a = np.arange(5000)
+    assert reg.sample(a) is not None and len(reg.sample(a)) == 5000
+    some = reg.sample(np.arange(5001))
+    assert len(np.unique(some)) == 5000 and some[0] == 0 and some[-1] == 5000
+    # vertex 0 in a triangle of area 0.5 facing +z and one of area 2 facing +x
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 2, 0], [0, 0, 2], [5, 5, 5]], float)
+    f = np.array([[0, 1, 2], [0, 3, 4]])
+    n = reg.vertex_normals(v, f)
+    np.testing.assert_allclose(n[0], np.array([4.0, 0, 1.0]) / np.sqrt(17), atol=1e-15)
+    np.testing.assert_allclose(n[1:5], [[0, 0, 1], [0, 0, 1], [1, 0, 0], [1, 0, 0]], atol=1e-15)
+    np.testing.assert_array_equal(n[5], [0, 0, 0])
+    np.testing.assert_array_equal(reg.spread(np.array([[0.0, 0, 0], [0.5, 0, 0], [1.2, 0, 0],
+                                                       [1.7, 0, 0], [3.1, 0, 0], [0.2, 0, 0]]),
+                                             1.0), [0, 2, 4])
+
+
+def test_kd_nearest_slides_the_nearest_vertex_towards_the_query():
+    """On a plane grid 1 cm apart: straight under the query within an edge; past the grid's
+    edge no more than one edge beyond its last vertex; the coarse stand-in with its
+    spacing as the edge."""
+    from shapes import grid
+
+    reg = core.registration
+    x, y, t = grid(11, 11, -0.05, 0.05, -0.05, 0.05)
+    v = np.stack([x, y, np.zeros_like(x)], axis=1)
+    near = reg.kd_nearest(v, t)
+    q = np.array([[0.003, 0.004, 0.01], [0.021, -0.018, -0.02], [0.2, 0.0, 0.01],
+                  [0.0, -0.08, 0.05]])
+    p, n = near(q)
+    edge = 0.01 * (1 + np.sqrt(2)) / 2  # the median of as many sides as diagonals
+    np.testing.assert_allclose(p, [[0.003, 0.004, 0], [0.021, -0.018, 0], [0.05 + edge, 0, 0],
+                                   [0, -0.05 - edge, 0]], atol=1e-15)
+    np.testing.assert_allclose(n, np.tile([0, 0, 1.0], (4, 1)), atol=1e-15)
+    coarse = reg.kd_nearest(v, t, spacing=0.02)
+    q2 = np.array([[0.003, 0.004, 0.01], [0.2, 0.0, 0.01]])
+    p, _n = coarse(q2)
+    kept = v[reg.spread(v, 0.02)]
+    last = kept[np.argmin(np.linalg.norm(kept - q2[1], axis=1))]  # its vertex nearest
+    np.testing.assert_allclose(p, [[0.003, 0.004, 0], last + [0.02, 0, 0]], atol=1e-15)
+    flipped = reg.kd_nearest(v, t, normals=np.tile([0, 0, -1.0], (len(v), 1)))
+    np.testing.assert_allclose(flipped(q[:1])[1], [[0, 0, -1.0]])
+
+
+def test_frames_and_turns_are_rotations():
+    from scipy.spatial.transform import Rotation
+
+    reg = core.registration
+    n = np.random.default_rng(9).normal(size=(6, 3))
+    n = np.r_[n, np.eye(3), -np.eye(3)]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    f = reg._frames(n)
+    np.testing.assert_allclose(f[:, :, 2], n, atol=1e-15)
+    np.testing.assert_allclose(f.transpose(0, 2, 1) @ f, np.tile(np.eye(3), (12, 1, 1)),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(f), 1.0, atol=1e-12)
+    angles = np.array([0.0, 0.5, 2.0, -1.0])
+    turns = reg._turns(n, angles)
+    for i in range(len(n)):
+        for j, a in enumerate(angles):
+            np.testing.assert_allclose(turns[i, j], Rotation.from_rotvec(n[i] * a).as_matrix(),
+                                       atol=1e-12)
+
+
+def test_patch_normals_of_a_folded_plane_see_only_their_radius():
+    """A tilted plane, folded 45 mm from the centre on one side: within 40 mm (the default
+    radius) the plane's own normal; within 80 mm the fold tilts it."""
+    reg = core.registration
+    x, y = np.meshgrid(np.linspace(-0.1, 0.1, 101), np.linspace(-0.1, 0.1, 101))
+    x, y = x.ravel(), y.ravel()
+    z = 0.3 * x + 0.2 * y + 0.05 + 0.8 * np.maximum(x - 0.045, 0.0)
+    p = np.stack([x, y, z], 1)
+    centre = np.array([[0.0, 0.0, 0.05]])
+    normal = np.array([-0.3, -0.2, 1.0]) / np.linalg.norm([-0.3, -0.2, 1.0])
+    got = reg.patch_normals(p, centre)[0]
+    assert abs(got @ normal) == pytest.approx(1.0, abs=1e-12)
+    assert abs(reg.patch_normals(p, centre, radius=0.08)[0] @ normal) < 0.999
+    # a second centre of no points: any normal, but its own
+    two = reg.patch_normals(p, np.r_[centre, [[5.0, 5.0, 5.0]]])
+    assert abs(two[0] @ normal) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_candidate_poses_lay_a_flat_scan_on_a_flat_skin_in_every_turn():
+    """A flat scan patch and a flat skin (z = 0): every pose puts the scan in the skin's
+    plane, its central point on a skin point, 2 x 12 poses per skin point 30 degrees
+    apart about the normal."""
+    from shapes import grid
+
+    reg = core.registration
+    x, y, _t = grid(21, 21, -0.05, 0.05, -0.05, 0.05)
+    skin = np.stack([x, y, np.zeros_like(x)], 1)
+    sx, sy, _t = grid(9, 9, -0.02, 0.02, -0.02, 0.02)
+    scan = apply(known_similarity() / [[1.37], [1.37], [1.37], [1]],
+                 np.stack([sx, sy, np.zeros_like(sx)], 1))
+    poses = reg.candidate_poses(scan, skin, np.tile([0, 0, 1.0], (len(skin), 1)))
+    anchors = reg.spread(skin, 0.02)
+    assert len(poses) == len(anchors) * 24 == 36 * 24
+    moved = np.einsum("kij,nj->kni", poses[:, :3, :3], scan) + poses[:, None, :3, 3]
+    assert np.abs(moved[..., 2]).max() < 1e-12
+    centre = scan[np.argmin(np.linalg.norm(scan - scan.mean(axis=0), axis=1))]
+    at = np.einsum("kij,j->ki", poses[:, :3, :3], centre) + poses[:, :3, 3]
+    np.testing.assert_allclose(at, np.repeat(skin[anchors], 24, axis=0), atol=1e-12)
+    r = poses[:, :3, :3].reshape(-1, 2, 12, 3, 3)
+    step = r[:, :, 1:] @ r[:, :, :-1].transpose(0, 1, 2, 4, 3)
+    np.testing.assert_allclose(step, np.broadcast_to(rotation((0, 0, 1), 30), step.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(r @ r.transpose(0, 1, 2, 4, 3), np.broadcast_to(np.eye(3),
+                                                                               r.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
+    # the two signs: the scan's normal up, then down
+    scan_n = known_similarity()[:3, 2] / 1.37
+    signs = np.einsum("asij,j->asi", r[:, :, 0], scan_n)[..., 2]
+    np.testing.assert_allclose(signs[:, 0] * signs[:, 1], -1.0, atol=1e-12)
+
+
+def test_scan_fits_overlap_and_truncated_distance_by_hand():
+    reg = core.registration
+    s = reg.ScanRegistration(np.eye(4), 0.0015, 0.5, "x", 1)
+    assert s.fits and not s.centred
+    s.residual = 0.00151
+    assert not s.fits
+    s.residual, s.overlap = 0.001, 0.49
+    assert not s.fits
+    pts = np.zeros((4, 3))
+    up = np.array([0, 0, 1.0])
+    heights = np.array([0.001, 0.002, 0.0021, 0.005])
+
+    def surface(p):
+        return p - heights[:, None] * up, np.tile(up, (len(p), 1))
+
+    assert reg.overlap_share(pts, surface) == 0.5
+    assert reg.overlap_share(pts, surface, gate=0.003) == 0.75
+    m = np.eye(4)
+    m[:3, 3] = (1.0, 2.0, 3.0)  # moved before the surface is asked: the same distances
+    assert reg.truncated_distance(pts, m, surface, 0.003) == pytest.approx(
+        (0.001 + 0.002 + 0.0021 + 0.003) / 4, abs=1e-15)
+
+
+def test_a_scan_in_place_stays_and_a_noisy_one_is_refused_with_the_figures(head_skin):
+    import scan_cases as sc
+
+    reg = core.registration
+    v, _f = sc.face_scan(120, 60, upper_only=True)
+    r = reg.register_scan(v, *head_skin, name="scan.ply",
+                          pairs=(v[:2], v[:2]))  # 2 pairs: too few, not used
+    assert r.start == "from where it was" and r.candidates == 1 and not r.centred
+    moved = np.abs(apply(r.matrix, v) - v).max()
+    print(f"in place: moved {moved * 1000:.4f} mm at most")
+    assert moved < 0.01e-3
+    assert r.residual < 0.02e-3 and r.overlap > 0.99 and r.fits
+    out = sc.SKIN_CENTRE + (v - sc.SKIN_CENTRE) * (1 + 0.0025 / np.linalg.norm(
+        v - sc.SKIN_CENTRE, axis=1, keepdims=True) * np.where(np.arange(len(v)) % 2, 1, -1)[:,
+                                                                                          None])
+    with pytest.raises(core.errors.FaceTissueError, match=(
+            r"noisy\.ply does not fit the CT skin in any pose \(from where it was\): at best "
+            r"\d+% of it lies within 2 mm of the skin \(needs 50%\), trimmed RMS 2\.\d\d mm "
+            r"\(at most 1\.5\)")):
+        reg.register_scan(out, *head_skin, name="noisy.ply")
+    with pytest.raises(core.errors.FaceTissueError, match="few.ply: 9 vertices are too few"):
+        reg.register_scan(v[:9], *head_skin, name="few.ply")
+
+
+def test_the_annotations_resolve():
+    import inspect
+    import typing
+
+    reg = core.registration
+    for obj in vars(reg).values():
+        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == reg.__name__:
+            typing.get_type_hints(obj)
