@@ -513,3 +513,167 @@ def test_the_annotations_resolve():
     for obj in vars(ad).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == ad.__name__:
             typing.get_type_hints(obj)
+
+
+def test_the_fits_report_is_its_own_result():
+    """The figures an adaptation reports are those of the face it returns: distances to
+    the target of the inner vertices, the edge ratios' 0.5th and 99.5th percentiles, the
+    flipped triangles."""
+    ad = core.adaptation
+    v, t = patch(9, 0.03)
+    tv, tt = bump_target(half=0.05, n=51)
+    nearest = ad.mesh_target(tv, tt)
+    a = core.progress.run(ad.adapt(v + [0, 0, 0.004], t, nearest,
+                                   ad.Settings(stiffness=(10.0, 1.0), iterations=2)))
+    inner = ad.inner_vertices(t, len(v))
+    d = np.linalg.norm(nearest(a.vertices).points - a.vertices, axis=1)[inner]
+    assert (a.after.median, a.after.p95, a.after.max) == pytest.approx(
+        (np.median(d), np.percentile(d, 95), d.max()), abs=1e-15)
+    d0 = np.linalg.norm(nearest(v + [0, 0, 0.004]).points - v - [0, 0, 0.004], axis=1)[inner]
+    assert (a.before.median, a.before.p95, a.before.max) == pytest.approx(
+        (np.median(d0), np.percentile(d0, 95), d0.max()), abs=1e-15)
+    ratio = ad.edge_ratios(v, a.vertices, core.prisms.topology(t, len(v)).edges)
+    assert a.edge_ratio == pytest.approx((np.percentile(ratio, 0.5), np.percentile(ratio, 99.5)),
+                                         abs=1e-15)
+    assert a.edge_ratio[0] < a.edge_ratio[1]  # the bump stretches some edges more
+    assert a.flipped == 0 and a.rounds == 4 and a.matched == 1.0
+
+
+def _plane_target(z, x0=-0.1, x1=0.1, n=21, pillar=None):
+    from shapes import grid
+
+    x, y, t = grid(n, n, x0, x1, -0.1, 0.1)
+    near = core.adaptation.mesh_target(np.stack([x, y, np.full_like(x, z)], 1), t)
+    if pillar is None:
+        return near
+
+    def with_pillars(p):
+        m = near(p)
+        m.pillar_normals = np.tile(pillar, (len(p), 1))
+        return m
+    return with_pillars
+
+
+def test_a_face_on_a_scan_and_the_skin_reports_the_shares_and_the_pillars_normals():
+    """The scan (z = 1 mm) covers x < 0 only; the skin (z = 0) all: the patch's 4 columns
+    at x < 0 are matched on the scan, the 5 others on the skin. The adapted normals are the
+    pillars' where the target gives them."""
+    ad = core.adaptation
+    v, t = patch(9, 0.03)
+    v = v + [0, 0, 0.003]
+    scan = _plane_target(0.001, -0.1, 0.0, n=21)
+    both = ad.both_targets(scan, _plane_target(0.0))
+    one = ad.Settings(stiffness=(1.0,), iterations=1)
+    a = core.progress.run(ad.adapt(v, t, both, one))
+    assert a.shares == pytest.approx((36 / 81, 45 / 81)) and a.matched == 1.0
+    assert "matched on the scan 44%, on the CT skin 56%" in a.summary()
+    far = ad.both_targets(_plane_target(1.0), _plane_target(0.0))
+    with pytest.raises(core.errors.FaceTissueError, match=r"match on the target \(the scan\)"):
+        core.progress.run(ad.adapt(v, t, far, one))
+    tilted = np.array([0.0, 0.6, 0.8])
+    b = core.progress.run(ad.adapt(v, t, _plane_target(0.0, pillar=tilted), one))
+    np.testing.assert_allclose(b.normals, np.tile(tilted, (81, 1)), atol=1e-15)
+
+
+def test_the_face_starts_from_the_pairs_when_its_placement_is_off_the_target():
+    """The face (in centimetres, its placement scaling it to metres) lies 3 mm over a
+    plane target but 0.5 m to its side; four pairs name CT points 1 mm over the target
+    (their nearest target points count). ICP from the placement cannot reach the target,
+    from the pairs it lands: that start wins."""
+    ad = core.adaptation
+    v, t = patch(9, 0.03)
+    local = v * 100.0
+    m = np.diag([0.01, 0.01, 0.01, 1.0])
+    m[:3, 3] = (0.5, 0.0, 0.003)
+    target = _plane_target(0.0)
+    index = np.array([0, 8, 72, 80, 40])
+    ct = v[index] + [0, 0, 0.001]
+    fit = core.progress.run(ad.fit_face(local, m, t, target, ad.Settings(stiffness=(1.0,),
+                                                                           iterations=1),
+                                        pairs=(index, ct), mode="RIGID"))
+    assert fit.start_text.startswith("from 5 pairs (RMS 0.00 mm), ICP 0.00 -> 0.00 mm")
+    world = local @ fit.start[:3, :3].T + fit.start[:3, 3]
+    np.testing.assert_allclose(world, v, atol=1e-9)
+    np.testing.assert_allclose(fit.adaptation.vertices, v, atol=1e-9)
+    # no pairs, the placement 3 mm over the target: ICP takes it down
+    m[0, 3] = 0.0
+    alone = core.progress.run(ad.fit_face(local, m, t, target, ad.Settings(stiffness=(1.0,),
+                                                                             iterations=1)))
+    assert alone.start_text == "from its placement, ICP 3.00 -> 0.00 mm"
+    np.testing.assert_allclose(alone.start[:3, 3], [0, 0, 0], atol=1e-12)
+
+
+def test_what_is_matched_in_a_round_by_hand():
+    """A target given point by point: 1 mm under the patch (9 x 9, 6 cm), 6 mm under 5
+    vertices (6%: the 90th percentile stays 1 mm, so the reach is 4 mm and they are not
+    matched), normals turned 59 degrees under 9 (matched), 61 under 9 (not), the target's
+    edge under 4 (not). Stiff and one round: the share matched is that of the start."""
+    ad = core.adaptation
+    v, t = patch(9, 0.03)
+    x, y = v[:, 0], v[:, 1]
+    far = (x > 0.029) & (np.abs(y) < 0.016)
+    tilt = np.where(x < -0.029, 59.0, np.where(np.abs(x) < 0.001, 61.0, 0.0))
+    edge = (x > 0.0074) & (x < 0.0076) & (y > 0.0074)
+    assert (far.sum(), (tilt == 59).sum(), (tilt == 61).sum(), edge.sum()) == (5, 9, 9, 4)
+
+    def nearest(p):
+        # the start's vertices by position (the patch hardly moves, stiff as it is)
+        k = np.argmin(np.linalg.norm(p[:, None, :2] - v[None, :, :2], axis=2), axis=1)
+        h = np.where(far[k], 0.006, 0.001)
+        a = np.radians(tilt[k])
+        n = np.stack([np.sin(a), np.zeros(len(p)), np.cos(a)], 1)
+        return ad.Match(p - np.c_[np.zeros((len(p), 2)), h], n, edge[k])
+
+    stiff = ad.Settings(stiffness=(1e6,), iterations=1)
+    a = core.progress.run(ad.adapt(v, t, nearest, stiff))
+    assert a.matched == (81 - 5 - 9 - 4) / 81
+    wide = core.progress.run(ad.adapt(v, t, nearest, ad.Settings(stiffness=(1e6,), iterations=1,
+                                                                  max_angle=np.radians(62))))
+    assert wide.matched == (81 - 5 - 4) / 81
+    # where none is inner (a strip of two triangles), the distances are of every vertex
+    strip = core.progress.run(ad.adapt(v[[0, 1, 9, 10]], np.array([[0, 2, 3], [0, 3, 1]]),
+                                       lambda p: ad.Match(p - [0, 0, 0.002],
+                                                          np.tile([0, 0, 1.0], (len(p), 1)),
+                                                          np.zeros(len(p), bool)), stiff))
+    assert strip.before.median == pytest.approx(0.002) and strip.before.max == pytest.approx(
+        0.002)
+    with pytest.raises(core.errors.FaceTissueError, match="names face vertex 3, but the face "
+                                                          "has 81 vertices"):
+        core.progress.run(ad.adapt(v, t, nearest, stiff, (np.array([-1, 3]), np.zeros((2, 3)))))
+
+
+def test_the_stiffness_sets_how_far_one_round_bends_the_patch():
+    """One round onto a bump at stiffness 10 (for an edge of 8 mm: the patch's 7.5 mm
+    sides stiffen it by (8 / 7.9)^4): how far the middle comes down, measured, and the
+    same at 10 times the stiffness for a patch whose edges are 10^(1/4) longer in the
+    scene's units (metres per unit)."""
+    ad = core.adaptation
+    v, t = patch(9, 0.03)
+    target = ad.mesh_target(*bump_target(half=0.05, n=51))
+    one = core.progress.run(ad.adapt(v, t, target, ad.Settings(stiffness=(10.0,),
+                                                               iterations=1)))
+    lift = one.vertices[40, 2]
+    print(f"one round at stiffness 10: the middle {lift * 1000:.4f} mm up")
+    assert 0.0128 < lift < 0.0134  # measured 13.12 mm
+    k = 10 ** 0.25
+    scaled = core.progress.run(ad.adapt(v, t, target, ad.Settings(
+        stiffness=(1.0,), iterations=1, metres_per_unit=1 / k)))
+    assert scaled.vertices[40, 2] == pytest.approx(lift, rel=1e-9)
+
+
+def test_conjugate_gradients_fall_back_to_the_exact_solve():
+    import scipy.sparse as sp
+
+    ad = core.adaptation
+    n = 30
+    rng = np.random.default_rng(11)
+    lap = ad.umbrella_laplacian(n, np.stack([np.arange(n - 1), np.arange(1, n)], 1))
+    system = (sp.identity(n) * 0.5 + lap.T @ lap).tocsr()
+    rhs = rng.normal(size=(n, 3))
+    exact = np.linalg.solve(system.toarray(), rhs)
+    near = ad.factor((sp.identity(n) * 0.55 + lap.T @ lap).tocsr())
+    got = ad._pcg_solve(system, rhs, near, np.zeros((n, 3)))
+    np.testing.assert_allclose(got, exact, rtol=1e-8, atol=1e-9)
+    poor = ad.factor(sp.identity(n, format="csr") * 3.0)
+    once = ad._pcg_solve(system, rhs, poor, np.zeros((n, 3)), iterations=1)
+    np.testing.assert_allclose(once, exact, rtol=1e-12, atol=1e-12)

@@ -354,3 +354,18 @@ def test_the_annotations_resolve():
     for obj in vars(r).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == r.__name__:
             typing.get_type_hints(obj)
+
+
+def test_the_thickness_field_smooths_by_1e_4_by_default():
+    """Depths that no plane holds: the spline passes near, not through, the pegs, by how
+    much it smooths (the default: 1e-4)."""
+    r = core.reconstruction
+    ex = sphere_exo()
+    pick = np.array([5, 40, 77, 120, 150, 199, 230, 260])
+    depths = np.array([5.0, 9.0, 6.5, 12.0, 3.0, 8.0, 11.0, 7.0])
+    feet = ex.vertices[pick]
+    field = r.thickness_field(ex, feet, depths)
+    np.testing.assert_array_equal(field, r.thickness_field(ex, feet, depths, smoothing=1e-4))
+    exact = r.thickness_field(ex, feet, depths, smoothing=0.0)
+    np.testing.assert_allclose(exact[pick], np.clip(depths, 3.0, 12.0), atol=1e-9)
+    assert 0 < np.abs(field[pick] - depths).max() < 0.1

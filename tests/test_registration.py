@@ -697,3 +697,104 @@ def test_the_annotations_resolve():
     for obj in vars(reg).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == reg.__name__:
             typing.get_type_hints(obj)
+
+
+def test_icp_runs_50_rounds_by_default(face_points):
+    """A surface that recedes as it is chased never lets ICP settle: it stops after its 50
+    rounds (a match for the start and one per round), and gives the start back."""
+    reg = core.registration
+    normal = np.array([0.0, 0.0, 1.0])
+    calls = []
+
+    def receding(p):
+        calls.append(1)
+        return p + 0.001 * len(calls) * normal, np.broadcast_to(normal, p.shape).copy()
+
+    result = reg.refine_icp(face_points, np.eye(4), receding)
+    assert len(calls) == 51 and result.iterations == 50
+
+
+@pytest.mark.parametrize("ratio,kept", [(1.5e-6, True), (0.5e-6, False)])
+def test_a_line_or_a_plane_is_told_at_1e_6_of_the_spread(ratio, kept):
+    """Centred points whose spread across the line (plane) is ``ratio`` of the spread
+    along it (singular values by hand: sqrt(10) a and sqrt(2) e along and across a line of
+    +-a, +-2a with +-e off it; sqrt(2) a, a and e for +-a, +-a, +-e on the axes)."""
+    reg = core.registration
+    a = 0.05
+    e = ratio * a * np.sqrt(10) / np.sqrt(2)
+    line = np.array([[a, 0, 0], [-a, 0, 0], [2 * a, 0, 0], [-2 * a, 0, 0], [0, e, 0],
+                     [0, -e, 0]])
+    e = ratio * a
+    plane = np.array([[a, 0, 0], [-a, 0, 0], [0, a, 0], [0, -a, 0], [0, 0, e], [0, 0, -e]])
+    for pts, mode, match in ((line, "RIGID", "on one line"), (plane, "AFFINE", "in one plane")):
+        if kept:
+            reg.fit_transform(pts, pts + 0.01, mode)
+        else:
+            with pytest.raises(core.errors.FaceTissueError, match=match):
+                reg.fit_transform(pts, pts + 0.01, mode)
+
+
+@pytest.mark.parametrize("ratio,refused", [(1.5e-3, True), (0.5e-3, False)])
+def test_mirrored_pairs_are_refused_unless_nearly_flat(ratio, refused):
+    """Pairs mirrored across their thinnest axis: refused when that axis holds more than
+    1e-3 of the largest spread (the cross-covariance's singular values: the squares of
+    the axes' half lengths here), else the nearest rotation (a half turn)."""
+    reg = core.registration
+    c = 0.05 * np.sqrt(ratio)
+    p = np.array([[0.05, 0, 0], [-0.05, 0, 0], [0, 0.03, 0], [0, -0.03, 0], [0, 0, c],
+                  [0, 0, -c]])
+    q = p * [1, 1, -1]
+    if refused:
+        with pytest.raises(core.errors.FaceTissueError, match="pairs are mirrored"):
+            reg.fit_transform(p, q, "RIGID")
+    else:
+        r = reg.fit_transform(p, q, "RIGID").matrix[:3, :3]
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+
+
+def test_similarity_icp_keeps_the_scale_within_2_3_and_1_5_of_its_starts():
+    """The start scales by 0.9; the cap is twice (half) the sphere: the fit would scale
+    by 0.5 (2), it may go to 0.6 (1.35) only."""
+    reg = core.registration
+    centre = np.array([0.01, -0.02, 0.03])
+    nearest = _sphere_nearest(centre, 0.1)
+    cap = _sphere_points()
+    start = np.diag([0.9, 0.9, 0.9, 1.0])
+    for size, scale in ((2.0, 0.6), (0.5, 1.35)):
+        r = reg.refine_icp((cap * size + centre) / 0.9, start, nearest, "SIMILARITY")
+        assert np.cbrt(np.linalg.det(r.matrix[:3, :3])) == pytest.approx(scale, abs=1e-12)
+    m = np.diag([0.5, 0.5, 0.5, 1.0])
+    np.testing.assert_allclose(reg._project(m, "SIMILARITY"), m, atol=1e-15)
+
+
+def test_icp_that_ends_twice_as_far_as_it_began_gives_the_start():
+    """A surface 1 mm off at the start, 2 mm off wherever ICP goes after: more than 1.5
+    times the start's RMS, so the start is the answer."""
+    reg = core.registration
+    pts = np.random.default_rng(10).normal(0, 0.05, (40, 3))
+    normal = np.array([0.0, 0.0, 1.0])
+    calls = []
+
+    def receding(later):
+        def surface(p):
+            calls.append(1)
+            off = 0.001 if len(calls) == 1 else later
+            return p + off * normal, np.broadcast_to(normal, p.shape).copy()
+        return surface
+
+    r = reg.refine_icp(pts, np.eye(4), receding(0.002), "RIGID", iterations=5)
+    assert r.rms_before == pytest.approx(0.001) and r.rms_after == r.rms_before
+    np.testing.assert_array_equal(r.matrix, np.eye(4))
+    calls.clear()  # 1.4 times: within, so where it went
+    r = reg.refine_icp(pts, np.eye(4), receding(0.0014), "RIGID", iterations=5)
+    assert r.rms_after == pytest.approx(0.0014) and r.matrix[2, 3] > 0.004
+
+
+def test_ten_scan_points_are_enough(head_skin):
+    import scan_cases as sc
+
+    v, _f = sc.face_scan(120, 60, upper_only=True)
+    few = v[np.linspace(0, len(v) - 1, 10).astype(int)]
+    r = core.registration.register_scan(few, *head_skin, name="ten.ply")
+    assert r.start == "from where it was" and r.candidates == 1
