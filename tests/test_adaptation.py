@@ -677,3 +677,45 @@ def test_conjugate_gradients_fall_back_to_the_exact_solve():
     poor = ad.factor(sp.identity(n, format="csr") * 3.0)
     once = ad._pcg_solve(system, rhs, poor, np.zeros((n, 3)), iterations=1)
     np.testing.assert_allclose(once, exact, rtol=1e-12, atol=1e-12)
+
+
+def _wings(degrees):
+    """Two triangles hinged on x = 0 (A = (0, -1), B = (0, 1)), their far corners at
+    (+-1, 0), both lifted by ``degrees`` about the hinge (a V): no triangle flips and no
+    edge changes length, but the hinge's fans fold."""
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    v = np.array([[0, -1, 0], [0, 1, 0], [c, 0, s], [-c, 0, s]], float)
+    return v, np.array([[0, 2, 1], [0, 1, 3]])
+
+
+@pytest.mark.parametrize("generic,asked,expect", [
+    (0.0, 88.0, "halfway"),  # the hinge's front would be cos 88 = 0.035 < 0.05
+    (0.0, 85.0, "all"),  # cos 85 = 0.087: in front enough
+    (81.4, 88.0, "halfway"),  # a generic front of 0.15 (>= 2 x 0.05) is guarded
+    (85.4, 88.0, "all"),  # one of 0.08 was nearly folded already: left as it is
+])
+def test_a_step_that_would_fold_a_fan_goes_halfway(generic, asked, expect):
+    ad = core.adaptation
+    x0, tris = _wings(generic)
+    new, _t = _wings(asked)
+    topo = core.prisms.topology(tris, 4)
+    thin = np.zeros(2, bool)
+    fronts = core.prisms.fan_fronts(x0, tris, skip=thin)[0]
+    got = ad._unfolded(x0, x0, new, tris, topo, thin, fronts)
+    np.testing.assert_allclose(got, new if expect == "all" else (x0 + new) / 2, atol=1e-15)
+
+
+def test_a_fan_folded_already_may_stay_as_it_is():
+    """The current face has the hinge folded (an earlier round's): a step that keeps its
+    fans as they are (a lift) goes all the way; one folding it further (89.5 degrees) stays
+    where it was (any part of the way folds it further)."""
+    ad = core.adaptation
+    x0, tris = _wings(0.0)
+    x, _t = _wings(88.0)
+    topo = core.prisms.topology(tris, 4)
+    thin = np.zeros(2, bool)
+    fronts = core.prisms.fan_fronts(x0, tris, skip=thin)[0]
+    lift = x + [0.0, 0.0, 0.01]
+    np.testing.assert_array_equal(ad._unfolded(x0, x, lift, tris, topo, thin, fronts), lift)
+    further, _t = _wings(89.5)
+    np.testing.assert_array_equal(ad._unfolded(x0, x, further, tris, topo, thin, fronts), x)

@@ -369,3 +369,8 @@ def test_the_thickness_field_smooths_by_1e_4_by_default():
     exact = r.thickness_field(ex, feet, depths, smoothing=0.0)
     np.testing.assert_allclose(exact[pick], np.clip(depths, 3.0, 12.0), atol=1e-9)
     assert 0 < np.abs(field[pick] - depths).max() < 0.1
+
+
+def test_an_empty_bone_marks_no_hole():
+    ex = plane_exo(bone=np.zeros((0, 3)))
+    assert not ex.over_hole.any() and len(ex.over_hole) == 121

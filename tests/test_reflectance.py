@@ -322,6 +322,9 @@ def test_scan_colours_come_from_the_texture_then_the_corners_then_the_vertices()
     # no material indices: every triangle the first material's
     one = rf.ScanColours(t, uv, None, [tex], vertex_colours=vertex)
     np.testing.assert_allclose(one.at(tri, bary), [[0.2] * 3] * 2)
+    # a texture with alpha: its colour only
+    rgba = np.concatenate([tex, np.full((2, 2, 1), 0.9)], axis=2)
+    np.testing.assert_allclose(rf.ScanColours(t, uv, None, [rgba]).at(tri, bary), [[0.2] * 3] * 2)
     # corners alone, vertices alone
     np.testing.assert_allclose(rf.ScanColours(t, corner_colours=corner).at(tri, bary),
                                [[1, 1, 1], [0.3, 0.6, 0.9]])
