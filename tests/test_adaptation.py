@@ -422,6 +422,11 @@ def test_unmatched_drift_is_bound_by_the_matched_within_six_rings():
     x[16:, 2] = 0.0025
     out, held = ad.bounded_drift(x0, x, matched, edges)
     assert held == 0 and out is x
+    # 1.5e-12 beyond the bound: held (the slack for rounding is 1e-12)
+    x[16:, 2] = 0.0025
+    x[20, 2] = 0.002 * 1.25 + 1.5e-12
+    out, held = ad.bounded_drift(x0, x, matched, edges)
+    assert held == 1 and out[20, 2] == 0.002 * 1.25
 
 
 def test_a_flat_patch_over_a_plane_drops_onto_it_exactly():
@@ -465,6 +470,10 @@ def test_the_reach_is_4_times_the_starts_90th_percentile_and_a_fifth_of_the_size
         core.progress.run(ad.adapt(v, np.zeros((0, 3), int), target))
     with pytest.raises(core.errors.FaceTissueError, match="degenerate"):
         core.progress.run(ad.adapt(np.zeros((25, 3)), t, target))
+    # apart, but each triangle in one place: no edge to set the stiffness by
+    two = np.repeat(np.array([[0.0, 0, 0], [0.05, 0, 0]]), 3, axis=0)
+    with pytest.raises(core.errors.FaceTissueError, match="degenerate"):
+        core.progress.run(ad.adapt(two, np.array([[0, 1, 2], [3, 4, 5]]), target))
 
 
 def test_the_target_marks_its_edge_and_gives_smooth_normals():
@@ -500,6 +509,10 @@ def test_both_targets_pick_the_scan_unless_it_is_off_or_2_mm_farther():
     np.testing.assert_array_equal(m.on_boundary, [False, False, False, False])
     # the skin's normals for the pillars where it is within 2 mm
     np.testing.assert_array_equal(m.pillar_normals, [up, up, up, side])
+    # exactly the gate farther is not farther than it (binary-exact distances)
+    exact = ad.both_targets(target(np.full(4, 0.75), side, [False] * 4),
+                            target(np.full(4, -0.5), up, [False] * 4), gate=0.25)(p)
+    assert not exact.second.any()
     wide = ad.both_targets(scan, skin, gate=0.003)(p)
     np.testing.assert_array_equal(wide.second, [False, False, True, False])
     np.testing.assert_array_equal(wide.pillar_normals, [up, up, up, up])
@@ -604,32 +617,34 @@ def test_the_face_starts_from_the_pairs_when_its_placement_is_off_the_target():
 
 
 def test_what_is_matched_in_a_round_by_hand():
-    """A target given point by point: 1 mm under the patch (9 x 9, 6 cm), 6 mm under 5
-    vertices (6%: the 90th percentile stays 1 mm, so the reach is 4 mm and they are not
-    matched), normals turned 59 degrees under 9 (matched), 61 under 9 (not), the target's
-    edge under 4 (not). Stiff and one round: the share matched is that of the start."""
+    """A target given point by point: 1 mm under the patch (9 x 9, 6 cm), 6 mm under 4
+    vertices and 4 mm (exactly the reach) under 1 (6%: the 90th percentile stays 1 mm, so
+    the reach is 4 mm: the 4 are not matched, the 1 is), normals turned 60 degrees (the
+    limit itself) under 9 (matched), 61 under 9 (not), the target's edge under 4 (not).
+    Stiff and one round: the share matched is that of the start."""
     ad = core.adaptation
     v, t = patch(9, 0.03)
     x, y = v[:, 0], v[:, 1]
     far = (x > 0.029) & (np.abs(y) < 0.016)
-    tilt = np.where(x < -0.029, 59.0, np.where(np.abs(x) < 0.001, 61.0, 0.0))
+    at_reach = far & (np.abs(y) < 0.001)
+    tilt = np.where(x < -0.029, 60.0, np.where(np.abs(x) < 0.001, 61.0, 0.0))
     edge = (x > 0.0074) & (x < 0.0076) & (y > 0.0074)
-    assert (far.sum(), (tilt == 59).sum(), (tilt == 61).sum(), edge.sum()) == (5, 9, 9, 4)
+    assert (far.sum(), (tilt == 60).sum(), (tilt == 61).sum(), edge.sum()) == (5, 9, 9, 4)
 
     def nearest(p):
         # the start's vertices by position (the patch hardly moves, stiff as it is)
         k = np.argmin(np.linalg.norm(p[:, None, :2] - v[None, :, :2], axis=2), axis=1)
-        h = np.where(far[k], 0.006, 0.001)
+        h = np.where(at_reach[k], 0.004, np.where(far[k], 0.006, 0.001))
         a = np.radians(tilt[k])
         n = np.stack([np.sin(a), np.zeros(len(p)), np.cos(a)], 1)
         return ad.Match(p - np.c_[np.zeros((len(p), 2)), h], n, edge[k])
 
     stiff = ad.Settings(stiffness=(1e6,), iterations=1)
     a = core.progress.run(ad.adapt(v, t, nearest, stiff))
-    assert a.matched == (81 - 5 - 9 - 4) / 81
+    assert a.matched == (81 - 4 - 9 - 4) / 81
     wide = core.progress.run(ad.adapt(v, t, nearest, ad.Settings(stiffness=(1e6,), iterations=1,
                                                                   max_angle=np.radians(62))))
-    assert wide.matched == (81 - 5 - 4) / 81
+    assert wide.matched == (81 - 4 - 4) / 81
     # where none is inner (a strip of two triangles), the distances are of every vertex
     strip = core.progress.run(ad.adapt(v[[0, 1, 9, 10]], np.array([[0, 2, 3], [0, 3, 1]]),
                                        lambda p: ad.Match(p - [0, 0, 0.002],

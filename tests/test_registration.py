@@ -798,3 +798,28 @@ def test_ten_scan_points_are_enough(head_skin):
     few = v[np.linspace(0, len(v) - 1, 10).astype(int)]
     r = core.registration.register_scan(few, *head_skin, name="ten.ply")
     assert r.start == "from where it was" and r.candidates == 1
+
+
+def test_icp_stops_once_a_step_is_below_1e_7(face_points):
+    """A surface that comes halfway each time (1.5 um off, then 0.75, ...): the steps are
+    those offsets, and the fifth (0.094 um) is the first below the tolerance."""
+    reg = core.registration
+    normal = np.array([0.0, 0.0, 1.0])
+    calls = []
+
+    def halving(p):
+        off = 1.5e-6 * 0.5 ** len(calls)
+        calls.append(1)
+        return p + off * normal, np.broadcast_to(normal, p.shape).copy()
+
+    r = reg.refine_icp(face_points, np.eye(4), halving)
+    assert r.iterations == 5
+    assert r.matrix[2, 3] == pytest.approx(1.5e-6 * (2 - 0.5 ** 4), rel=1e-6)
+
+
+def test_patch_normals_of_centres_far_from_every_point_are_still_unit():
+    reg = core.registration
+    p = np.random.default_rng(12).normal(0, 0.05, (50, 3))
+    n = reg.patch_normals(p, np.array([[5.0, 5.0, 5.0], [6.0, 5.0, 5.0]]))
+    assert n.shape == (2, 3)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
