@@ -526,6 +526,10 @@ def test_the_annotations_resolve():
     for obj in vars(ad).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == ad.__name__:
             typing.get_type_hints(obj)
+            for member in vars(obj).values() if inspect.isclass(obj) else ():
+                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
+                if inspect.isfunction(f):  # methods, class methods, properties
+                    typing.get_type_hints(f)
 
 
 def test_the_fits_report_is_its_own_result():

@@ -354,6 +354,10 @@ def test_the_annotations_resolve():
     for obj in vars(r).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == r.__name__:
             typing.get_type_hints(obj)
+            for member in vars(obj).values() if inspect.isclass(obj) else ():
+                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
+                if inspect.isfunction(f):  # methods, class methods, properties
+                    typing.get_type_hints(f)
 
 
 def test_the_thickness_field_smooths_by_1e_4_by_default():
@@ -374,3 +378,14 @@ def test_the_thickness_field_smooths_by_1e_4_by_default():
 def test_an_empty_bone_marks_no_hole():
     ex = plane_exo(bone=np.zeros((0, 3)))
     assert not ex.over_hole.any() and len(ex.over_hole) == 121
+
+
+def test_the_limits_themselves_are_within():
+    """A bone exactly 80 mm across is a skull; exo-surface exactly the hole distance from
+    the bone is not over a hole."""
+    r = core.reconstruction
+    box = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    r.check_skull(box * [0.12, 0.1, 0.08])
+    ex = plane_exo()
+    bone = ex.vertices - [0.0, 0.0, r.HOLE_DISTANCE]
+    assert not plane_exo(bone=bone).over_hole.any()

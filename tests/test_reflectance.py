@@ -407,3 +407,21 @@ def test_the_annotations_resolve():
     for obj in vars(rf).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == rf.__name__:
             typing.get_type_hints(obj)
+            for member in vars(obj).values() if inspect.isclass(obj) else ():
+                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
+                if inspect.isfunction(f):  # methods, class methods, properties
+                    typing.get_type_hints(f)
+
+
+def test_the_limits_themselves_count_as_within():
+    """A point exactly 2 mm over the scan takes its colour; a face normal exactly at the
+    largest angle is facing (cos 0.8, binary-exact)."""
+    rf = core.reflectance
+    v, t = _two_triangle_scan()
+    colours = rf.ScanColours(t, vertex_colours=np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0],
+                                                         [0, 1, 0]], float))
+    got = rf.gated_sampler(v, colours)(np.array([[0.005, 0.004, 0.002]]))
+    assert np.isfinite(got).all()
+    points = np.array([[0.005, 0.004, 0.001]])
+    cover = rf.coverage(points, np.array([[0.0, 0.6, 0.8]]), v, t, max_angle=np.arccos(0.8))
+    np.testing.assert_array_equal(cover, [1])

@@ -697,6 +697,10 @@ def test_the_annotations_resolve():
     for obj in vars(reg).values():
         if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == reg.__name__:
             typing.get_type_hints(obj)
+            for member in vars(obj).values() if inspect.isclass(obj) else ():
+                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
+                if inspect.isfunction(f):  # methods, class methods, properties
+                    typing.get_type_hints(f)
 
 
 def test_icp_runs_50_rounds_by_default(face_points):
@@ -823,3 +827,25 @@ def test_patch_normals_of_centres_far_from_every_point_are_still_unit():
     n = reg.patch_normals(p, np.array([[5.0, 5.0, 5.0], [6.0, 5.0, 5.0]]))
     assert n.shape == (2, 3)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
+
+
+def test_the_limits_themselves():
+    """6 face vertices are enough for ICP; a match exactly 3 medians off is kept, as is
+    the farthest when nothing is trimmed; half the points exactly 3 mm off are in place;
+    as many points as asked for are the points themselves."""
+    reg = core.registration
+    pts = np.c_[np.random.default_rng(13).uniform(-0.05, 0.05, (6, 2)), np.full(6, 0.003)]
+
+    def plane(p):
+        return p * [1, 1, 0], np.tile([0.0, 0.0, 1.0], (len(p), 1))
+
+    assert reg.refine_icp(pts, np.eye(4), plane).rms_after < 1e-15
+    z = np.zeros((10, 3))
+    far = np.array([1, 1, 1, 1, 1, 2, 3, 4.5, 50, 60], float)
+    near = lambda p: (p - np.c_[np.zeros((10, 2)), far], np.tile([0, 0, 1.0], (10, 1)))  # noqa: E731
+    np.testing.assert_array_equal(reg.trimmed_matches(z, near, trim=0.0)[3], [1] * 8 + [0] * 2)
+    flat = np.c_[np.random.default_rng(14).uniform(1.0, 2.0, (5, 2)), np.zeros(5)]
+    heights = np.array([0.0, 0.001, 0.003, 0.004, 0.005])
+    assert reg.in_place(flat, lambda p: (p - heights[:, None] * [0, 0, 1.0], None))
+    a = np.arange(5000)
+    assert reg.sample(a) is a
