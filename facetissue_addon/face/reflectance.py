@@ -44,8 +44,9 @@ def rasterize(uv: np.ndarray, resolution: int) -> Texels:
     rows, cols, tri, bary = [], [], [], []
     lo = np.floor(uv.min(axis=1)).astype(np.int64)
     hi = np.ceil(uv.max(axis=1)).astype(np.int64)
-    lo = np.clip(lo, 0, resolution - 1)
-    hi = np.clip(hi, 0, resolution - 1)
+    # a triangle past the image's far (near) side gets an empty range here
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, resolution - 1)
     a, b, c = uv[:, 0], uv[:, 1], uv[:, 2]
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
     eps = 1e-9
@@ -164,8 +165,10 @@ class ScanColours:
             mat = self.material[triangle] if self.material is not None \
                 else np.zeros(len(triangle), np.int64)
             for m, tex in enumerate(self.textures):
-                sel = (mat == m) & (tex is not None)
-                if tex is not None and sel.any():
+                if tex is None:
+                    continue
+                sel = mat == m
+                if sel.any():
                     out[sel] = bilinear(tex, uv[sel])[:, :3]
         todo = np.isnan(out[:, 0])
         if todo.any() and self.corner_colours is not None:
