@@ -498,12 +498,12 @@ def test_a_start_for_the_face_on_the_skins_front():
     the skin's."""
     reg = core.registration
     k = np.arange(100.0)
-    skin = np.stack([k % 7, k, (k % 10) * 2.0], axis=1)
+    skin = np.stack([k % 7 + 3.0, k, (k % 10) * 2.0], axis=1)  # no axis' least alike
     face = np.array([[1.0, 5.0, 3.0], [3.0, 8.0, 1.0], [2.0, 6.0, 8.0]])
     t = reg.centred_start(face, skin)
     front = skin[:10]
     np.testing.assert_allclose(t, [front[:, 0].mean() - 2.0, 0.0 - 5.0, 9.0 - 4.0])
-    np.testing.assert_allclose(t, [24 / 10 - 2.0, -5.0, 5.0])  # x: 0..6, 0..2
+    np.testing.assert_allclose(t, [3.0 + 24 / 10 - 2.0, -5.0, 5.0])  # x: 3 + 0..6, 0..2
 
 
 def test_in_place_is_half_the_points_within_3_mm_wherever_they_are():
