@@ -604,14 +604,20 @@ def test_the_face_starts_from_the_pairs_when_its_placement_is_off_the_target():
     m[:3, 3] = (0.5, 0.0, 0.003)
     target = _plane_target(0.0)
     index = np.array([0, 8, 72, 80, 40])
-    ct = v[index] + [0, 0, 0.001]
+    aside = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0, 0, 0]]) * 0.002
+    ct = v[index] + [0, 0, 0.001] + aside  # picked 2 mm aside, the last exactly
+    # the pairs' own RMS (a rigid fit onto the target under them, by registration.py)
+    world = local[index] @ m[:3, :3].T + m[:3, 3]
+    rms = core.registration.fit_transform(world, ct * [1, 1, 0], "RIGID").rms
     fit = core.progress.run(ad.fit_face(local, m, t, target, ad.Settings(stiffness=(1.0,),
                                                                            iterations=1),
                                         pairs=(index, ct), mode="RIGID"))
-    assert fit.start_text.startswith("from 5 pairs (RMS 0.00 mm), ICP 0.00 -> 0.00 mm")
+    assert 1.5e-3 < rms < 2.0e-3
+    assert fit.start_text.startswith(f"from 5 pairs (RMS {rms * 1000:.2f} mm), ICP ")
     world = local @ fit.start[:3, :3].T + fit.start[:3, 3]
-    np.testing.assert_allclose(world, v, atol=1e-9)
-    np.testing.assert_allclose(fit.adaptation.vertices, v, atol=1e-9)
+    np.testing.assert_allclose(world[:, 2], 0.0, atol=1e-9)  # on the target (a plane)
+    assert np.abs(world - v).max() < 0.001  # the picks' 2 mm aside pull it a little round
+    np.testing.assert_allclose(fit.adaptation.vertices[:, 2], 0.0, atol=1e-9)
     # no pairs, the placement 3 mm over the target: ICP takes it down
     m[0, 3] = 0.0
     alone = core.progress.run(ad.fit_face(local, m, t, target, ad.Settings(stiffness=(1.0,),
