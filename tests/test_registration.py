@@ -849,3 +849,19 @@ def test_the_limits_themselves():
     assert reg.in_place(flat, lambda p: (p - heights[:, None] * [0, 0, 1.0], None))
     a = np.arange(5000)
     assert reg.sample(a) is a
+
+
+def test_the_similarity_part_of_a_mirror_turns_its_least_stretched_axis():
+    """As for ICP's projection: a matrix mirrored along its least stretched axis has the
+    rotation that turns that axis back as its similarity part (truth: the rotation it was
+    built from)."""
+    reg = core.registration
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    m = np.eye(4)
+    m[:3, :3] = q @ np.diag([1.4, 1.2, -1.0])
+    s, b = reg.similarity_part(m)
+    scale = np.cbrt(1.4 * 1.2 * 1.0)
+    np.testing.assert_allclose(s[:3, :3] / scale, q, atol=1e-12)
+    np.testing.assert_allclose(s[:3, :3] @ b, m[:3, :3], atol=1e-12)
