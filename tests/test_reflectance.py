@@ -268,6 +268,7 @@ def test_bake_colours_each_texel_at_its_point_and_clips_to_0_1():
     np.testing.assert_allclose(image[..., 1], np.clip(y, 0, 1), atol=1e-12)
     np.testing.assert_allclose(image[..., 2], np.clip(x * 4 - 1, 0, 1), atol=1e-12)
     np.testing.assert_array_equal(image[..., 3], 1.0)
+    assert image.shape == (8, 8, 4)  # RGBA
 
 
 def test_bake_grows_a_margin_of_8_texels_and_fills_what_the_gate_left():
