@@ -525,7 +525,7 @@ def test_in_place_is_half_the_points_within_3_mm_wherever_they_are():
     assert reg.in_place(pts, surface([0.0, 0.0, 0.004, 0.04, 0.05]), tolerance=0.0045)
 
 
-def test_samples_spread_through_the_array_and_vertex_normals_weigh_by_area():
+def test_samples_spread_through_the_array_and_area_normals_weigh_by_area():
     reg = core.registration
     np.testing.assert_array_equal(reg.sample(np.arange(10), 4), [0, 3, 6, 9])
     a = np.arange(5000)
@@ -535,7 +535,7 @@ def test_samples_spread_through_the_array_and_vertex_normals_weigh_by_area():
     # vertex 0 in a triangle of area 0.5 facing +z and one of area 2 facing +x
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 2, 0], [0, 0, 2], [5, 5, 5]], float)
     f = np.array([[0, 1, 2], [0, 3, 4]])
-    n = reg.vertex_normals(v, f)
+    n = reg.area_normals(v, f)
     np.testing.assert_allclose(n[0], np.array([4.0, 0, 1.0]) / np.sqrt(17), atol=1e-15)
     np.testing.assert_allclose(n[1:5], [[0, 0, 1], [0, 0, 1], [1, 0, 0], [1, 0, 0]], atol=1e-15)
     np.testing.assert_array_equal(n[5], [0, 0, 0])
