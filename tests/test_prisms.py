@@ -552,3 +552,12 @@ def test_every_ray_too_thick_is_refused_with_the_cap_and_the_thinnest():
     with pytest.raises(core.errors.FaceTissueError,
                        match=r"maximum thickness \(5\.0 mm; the thinnest is 12\.0 mm\)"):
         build(face, wall, max_thickness=0.005)
+
+
+def test_fan_fronts_with_every_triangle_skipped_gives_the_untouched_answer():
+    """Every triangle a sliver: no vertex has a fan, so each gets margin 1 (as a vertex of
+    no triangle does), not a numpy casting error."""
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    t = np.array([[0, 1, 2], [1, 3, 2]])
+    margin, direction = core.prisms.fan_fronts(v, t, skip=np.ones(2, bool))
+    assert np.array_equal(margin, np.ones(4)) and direction.shape == (4, 3)

@@ -133,7 +133,8 @@ def fan_fronts(vertices: np.ndarray, triangles: np.ndarray, start: np.ndarray | 
         return low
 
     if start is None:
-        d = np.stack([np.bincount(cv, fn[cf, k], n) for k in range(3)], axis=1)
+        # float even when no triangle is left (numpy counts an empty list in integers)
+        d = np.stack([np.bincount(cv, fn[cf, k], n) for k in range(3)], axis=1).astype(np.float64)
     else:
         d = np.asarray(start, np.float64).copy()
     d /= np.maximum(np.linalg.norm(d, axis=1), 1e-300)[:, None]
