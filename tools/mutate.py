@@ -3,7 +3,7 @@ comparisons and constants?
 
     .venv/bin/python tools/mutate.py facetissue_addon/face/registration.py
         [--tests tests/test_registration.py] [--sample 30] [--seed 1] [--timeout 300]
-        [--list]
+        [--list] [--no-baseline]
 
 Each mutant is one slip put into a copy of the source tree: an arithmetic operator
 swapped (+ -, * /, ** *), a comparison turned (< <=, > >=, == !=, and its opposite), a
@@ -110,8 +110,9 @@ def mutate(tree, site) -> tuple[ast.AST, int, str]:
 def run_mutant(source_rel: str, code: str, tests: list[str], timeout: float) -> str:
     with tempfile.TemporaryDirectory(prefix="facetissue-mutant-") as tmp:
         dst = pathlib.Path(tmp) / "tree"
+        # demo/ stays: tests/tissue_cases.py imports demo/mediapipe_case.py
         shutil.copytree(ROOT, dst, symlinks=True, ignore=shutil.ignore_patterns(
-            ".git", "dist", "wheels", "__pycache__", "demo", "docs", ".pytest_cache"))
+            ".git", "dist", "wheels", "__pycache__", "docs", ".pytest_cache"))
         (dst / source_rel).write_text(code)
         env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
         try:
@@ -133,6 +134,8 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--timeout", type=float, default=300.0)
     p.add_argument("--list", action="store_true", help="list the sites and stop")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="skip the check that the unmutated tree's tests pass")
     args = p.parse_args()
     rel = pathlib.Path(args.module)
     source = (ROOT / rel).read_text()
@@ -146,6 +149,14 @@ def main() -> int:
             _t, line, text = mutate(tree, s)
             print(f"{rel}:{line}: {text}")
         return 0
+    # the tests must pass on the unmutated tree, or every mutant counts as caught (a test
+    # file that fails to import in the copy did so, and scored 100%)
+    if not args.no_baseline:
+        outcome = run_mutant(str(rel), source, tests, args.timeout)
+        if outcome != "survived":
+            print(f"{rel}: the unmutated tree's tests do not pass ({outcome}): no score",
+                  flush=True)
+            return 1
     caught = 0
     for n, s in enumerate(chosen, 1):
         mutant, line, text = mutate(tree, s)
