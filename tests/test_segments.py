@@ -330,3 +330,215 @@ def test_mediapipe_jaw_presets_alone_and_with_muscles(mediapipe):
     # no skin triangle flips (the whole lower lip on the mandible: with its corner's
     # triangles across the cut, jawForward with mentalis flipped 2)
     assert [f for _d, f in found.values()] == [0, 0, 0, 0, 0]
+
+
+# -- small exact cases (hand-computed truth, tiny inputs) -------------------------------------
+
+def _synthetic_mediapipe_face():
+    """468 vertices with MediaPipe's topology (each NEIGHBOURS ring as a fan) placed by
+    hand: mouth corners (61, 291) at x -+25 mm, z 0; the inner lip contours 2 mm above
+    and below the slit z = 0.15 |x| from x -20 to 20 mm (their corners 78, 308 on it);
+    the sulcus (18) at z -15 mm; the other vertices on a grid. Symmetric
+    about x = 0, the nose's tip (4) 50 mm in front (-y)."""
+    mp = core.mediapipe
+    fans = [(v, a, b) for v, ring in mp.NEIGHBOURS.items()
+            for a, b in zip(ring, ring[1:] + ring[:1])]
+    tri = np.array(fans)
+    outer = np.zeros((468, 3))
+    xs, zs = np.array([-55, -40, -24, -21, -10, 0, 10, 21, 24, 40, 55]), np.arange(-45, 30, 5)
+    gx, gz = np.meshgrid(xs, zs, indexing="ij")
+    grid = np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel() + 0.5], 1) * MM  # 165 points
+    named = {61: (-25, 0), 291: (25, 0), 18: (0, -15), 4: (0, 0)}
+    upper, lower = np.array(mp.UPPER_LIP_INNER), np.array(mp.LOWER_LIP_INNER)
+    for k, (u, lo) in enumerate(zip(upper, lower)):
+        x = -20 + 4 * k
+        z = 0 if k in (0, 10) else 2
+        # the slit a V: z = 0.15 |x| mm (3 mm at its ends, 0 in the middle)
+        named[int(u)], named[int(lo)] = (x, 0.15 * abs(x) + z), (x, 0.15 * abs(x) - z)
+    rest = [v for v in range(468) if v not in named]
+    # grid points first, then the rest mirrored pairs far above (forehead: z 40 mm +)
+    outer[rest[:len(grid)]] = grid
+    extra = rest[len(grid):]
+    for k, v in enumerate(extra):
+        outer[v] = ((-1) ** k * (30 + k // 2) * MM, 0.0, (40 + k // 2) * MM)
+    for v, (x, z) in named.items():
+        outer[v] = (x * MM, 0.0, z * MM)
+    # the lips' contours not in x order front to back (the slit is read along x)
+    outer[upper, 1] = outer[lower, 1] = ((np.arange(11) * 7) % 11) * 0.1 * MM
+    # the tip in front, the face's mean on x = 0: forward is -y exactly
+    outer[4] = (0.0, -50 * MM, 0.0)
+    if len(extra) % 2:
+        outer[extra[-1], 0] = 0.0
+    inner = outer + np.array([0.0, 10 * MM, 0.0])
+    return outer, inner, tri
+
+
+def test_suggest_cuts_the_mandible_and_chin_where_the_landmarks_put_them():
+    seg, mp = core.segments, core.mediapipe
+    outer, inner, tri = _synthetic_mediapipe_face()
+    assert mp.is_mediapipe(468, tri) and abs(outer[:, 0].mean()) < 1e-12
+    # a vertex exactly at the slit's end (x = -20 mm), between the slit and the cheek's
+    # margin: outside the slit's span, so not on the mandible (10 mm below the corners)
+    edge = [v for v in range(468) if v not in mp.UPPER_LIP_INNER + mp.LOWER_LIP_INNER][-1]
+    outer[edge] = (-20 * MM, 0.0, -5 * MM)
+    edge2 = [v for v in range(468) if v not in mp.UPPER_LIP_INNER + mp.LOWER_LIP_INNER][-2]
+    outer[edge2] = (20 * MM, 0.0, -5 * MM)
+    mandible, chin = seg.suggest(outer, inner, tri)
+    x, z = outer[:, 0] / MM, outer[:, 2] / MM
+    # by hand: between the slit's ends below z = 0, outside below z = -10 mm; the upper
+    # inner contour never, the lower (without its corners) always
+    want = np.where((x > -20) & (x < 20), z < 0.15 * np.abs(x), z < -10)
+    want[list(mp.UPPER_LIP_INNER)] = False
+    want[[v for v in mp.LOWER_LIP_INNER if v not in (78, 308)]] = True
+    assert not want[[edge, edge2]].any()
+    assert mandible.name == "Mandible" and chin.name == "Chin"
+    np.testing.assert_array_equal(mandible.vertices, np.flatnonzero(want))
+    # the chin: below the sulcus (z -15 mm), within the corners' half-width (25 mm)
+    np.testing.assert_array_equal(chin.vertices, np.flatnonzero((z < -15) & (np.abs(x) < 25)))
+    assert 10 < len(chin.vertices) < len(mandible.vertices)
+    np.testing.assert_allclose(mandible.pivot, (inner[234] + inner[454]) / 2, atol=1e-15)
+    np.testing.assert_allclose(chin.pivot, inner[199], atol=0)
+    # the V's bottom counts: grid points 0.5 mm up at x = +-10 mm are under the slit
+    assert want[(np.abs(np.abs(x) - 10) < 1e-9) & (np.abs(z - 0.5) < 1e-9)].sum() == 2
+
+
+def test_jaw_poses_move_the_mandible_their_way():
+    seg, err = core.segments, core.errors.FaceTissueError
+    outer, inner, _tri = _synthetic_mediapipe_face()
+    np.testing.assert_allclose(seg.anterior(outer), [0.0, -1.0, 0.0], atol=1e-12)
+    mandible = seg.Segment("Mandible", np.arange(10), np.array([0.01, 0.08, 0.02]))
+    fwd = seg.jaw_pose("jawForward", mandible, outer, 0.5)
+    np.testing.assert_allclose(fwd.rotation, np.eye(3), atol=0)
+    np.testing.assert_allclose(fwd.translation, [0.0, -2.5 * MM, 0.0], atol=1e-15)
+    np.testing.assert_allclose(seg.jaw_pose("jawLeft", mandible, outer).translation,
+                               [5 * MM, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(seg.jaw_pose("jawRight", mandible, outer, 0.2).translation,
+                               [-1 * MM, 0.0, 0.0], atol=1e-15)
+    for strength in (1.0, 0.25):
+        opened = seg.jaw_pose("jawOpen", mandible, outer, strength)
+        assert opened.angle() == pytest.approx(np.radians(12) * strength, abs=1e-12)
+        np.testing.assert_allclose(opened.apply(mandible.pivot[None])[0], mandible.pivot,
+                                   atol=1e-15)  # about the condyles
+        front = mandible.pivot + np.array([0.0, -0.05, 0.0])  # 5 cm in front: goes down
+        moved = opened.apply(front[None])[0]
+        assert moved[2] - front[2] == pytest.approx(-0.05 * np.sin(np.radians(12) * strength),
+                                                    abs=1e-12)
+        np.testing.assert_allclose(opened.rotation @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0],
+                                   atol=1e-12)  # the axis across (x)
+    # a face of any other count: toward the vertex farthest from the middle
+    blob = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, -0.01, 0.05],
+                     [0.0, -0.03, 0.0]])
+    # the middle (2, -6, 10) mm; the farthest its 4th vertex, (-2, -4, 40) mm off it
+    np.testing.assert_allclose(seg.anterior(blob), np.array([-1.0, -2.0, 0.0]) / np.sqrt(5),
+                               atol=1e-12)
+    with pytest.raises(err, match="no forward direction"):
+        seg.anterior(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.01], [0.0, 0.0, -0.01]]))
+    with pytest.raises(err, match="unknown jaw pose 'jawUp'"):
+        seg.jaw_pose("jawUp", mandible, outer)
+    for bad in (-0.1, 1.1):
+        with pytest.raises(err, match="outside 0-1"):
+            seg.jaw_pose("jawOpen", mandible, outer, bad)
+    seg.jaw_pose("jawOpen", mandible, outer, 0.0)  # the ends are allowed
+    seg.jaw_pose("jawOpen", mandible, outer, 1.0)
+
+
+def test_small_rigid_helpers_exactly():
+    seg = core.segments
+    shift = seg.Rigid(np.eye(3), np.array([3.0, -6.0, 9.0]))
+    assert shift.angle() == 0.0 and not shift.is_identity() and seg.Rigid().is_identity()
+    np.testing.assert_allclose(shift.part(1 / 3).translation, [1.0, -2.0, 3.0], atol=1e-15)
+    assert seg.Rigid(np.eye(3), np.full(3, 1e-12)).is_identity()
+    assert not seg.Rigid(np.eye(3), np.array([0.0, 2e-12, 0.0])).is_identity()
+    quarter = seg.Rigid.about([1.0, 0.0, 0.0], (0.0, 0.0, 2.0), np.pi / 2, (0.0, 0.0, 0.5))
+    np.testing.assert_allclose(quarter.apply([[2.0, 0.0, 0.0]]), [[1.0, 1.0, 0.5]], atol=1e-15)
+    assert quarter.angle() == pytest.approx(np.pi / 2, abs=1e-12)
+    half = quarter.part(0.5)  # 45 degrees about the same axis, half the slide
+    assert half.angle() == pytest.approx(np.pi / 4, abs=1e-12)
+    np.testing.assert_allclose(half.apply([[1.0, 0.0, 7.0]]), [[1.0, 0.0, 7.25]], atol=1e-14)
+    np.testing.assert_allclose(seg.Rigid(np.eye(3) * 0.0 + np.diag([1.0, -1.0, -1.0])).angle(),
+                               np.pi, atol=1e-12)
+    # between: a quarter of the way from the quarter turn to a pure shift
+    a, b = quarter, shift
+    q = seg.between(a, b, 0.0)
+    np.testing.assert_allclose(q.rotation, a.rotation, atol=1e-12)
+    np.testing.assert_allclose(q.translation, a.translation, atol=1e-12)
+    q = seg.between(a, b, 1.0)
+    np.testing.assert_allclose(q.translation, b.translation, atol=1e-12)
+    # increments: 4 degrees or 3 mm each, at most 64
+    assert seg.increments_for([seg.Rigid()]) == 1
+    assert seg.increments_for([seg.Rigid.about([0, 0, 0], angle=np.radians(10))]) == 3
+    assert seg.increments_for([seg.Rigid.about([0, 0, 0], angle=np.radians(8))]) == 2
+    assert seg.increments_for([seg.Rigid(np.eye(3), np.array([0.0, 7e-3, 0.0])),
+                               seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1e-3]))]) == 3
+    assert seg.increments_for([seg.Rigid(np.eye(3), np.array([1.0, 0.0, 0.0]))]) == 64
+
+
+def test_labels_carry_and_flips_by_hand():
+    seg = core.segments
+    big = seg.Segment("Mandible", np.array([0, 1, 2, 3]), np.zeros(3))
+    small = seg.Segment("Chin", np.array([2, 3]), np.zeros(3))
+    for order in ([big, small], [small, big]):
+        lab = seg.labels(6, order)
+        k_big, k_small = order.index(big), order.index(small)
+        np.testing.assert_array_equal(lab, [k_big, k_big, k_small, k_small, -1, -1])
+    # carried: every layer's node of a labelled vertex (n = 2, three layers)
+    pos = np.arange(18, dtype=float).reshape(6, 3)
+    up = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 100.0]))
+    got = seg.carried(pos, 2, np.array([-1, 0]), [up])
+    np.testing.assert_array_equal(got[[1, 3, 5], 2] - pos[[1, 3, 5], 2], 100.0)
+    np.testing.assert_array_equal(got[[0, 2, 4]], pos[[0, 2, 4]])
+    # flips: a triangle turned over; one turned 180 degrees by its own bone is no flip;
+    # one turned exactly 90 degrees is; a degenerate one never
+    rest = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0]])
+    tri = np.array([[0, 1, 2], [3, 4, 5]])
+    over = rest.copy()
+    over[2, 1] = -1.0
+    np.testing.assert_array_equal(seg.flipped_triangles(rest, over, tri), [True, False])
+    np.testing.assert_array_equal(seg.flipped_triangles(rest, rest, tri), [False, False])
+    side = rest.copy()
+    side[2] = (0.0, 0.0, 1.0)  # normal now -y: 90 degrees from +z
+    assert seg.flipped_triangles(rest, side, tri)[0]
+    side[2] = (0.0, 0.01, 1.0)  # just under 90: no flip
+    assert not seg.flipped_triangles(rest, side, tri)[0]
+    turn = seg.Rigid.about([0, 0, 0], (1.0, 0.0, 0.0), np.pi)
+    turned = turn.apply(rest)
+    lab = np.array([0, 0, 0, -1, -1, -1])
+    assert seg.flipped_triangles(rest, turned, tri)[0]
+    assert not seg.flipped_triangles(rest, turned, tri, lab, [turn]).any()
+    # the majority: two of three corners on the turned bone decide
+    for lab in ([0, 0, -1, -1, -1, -1], [0, -1, 0, -1, -1, -1], [-1, 0, 0, -1, -1, -1]):
+        assert not seg.flipped_triangles(rest, turned, tri, np.array(lab), [turn])[0], lab
+    assert seg.flipped_triangles(rest, turned, tri, np.array([0, -1, -1, 0, 0, 0]), [turn])[0]
+
+
+def test_bone_force_and_torn_guards_by_hand():
+    seg = core.segments
+    ms, sim = _rigid_case()
+    k = float(np.median(ms.stiffness))
+    assert seg.bone_force(sim, []) == 0.0
+    assert seg.bone_force(sim, [seg.Rigid()]) == 0.0
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 3 * MM, 4 * MM]))
+    assert seg.bone_force(sim, [seg.Rigid(), lift]) == pytest.approx(k * 5 * MM, rel=1e-12)
+    # a turn: the bone node farthest from the axis moves most (the slab's corner)
+    turn = seg.Rigid.about([0.0, 0.0, 0.0], (0.0, 0.0, 1.0), np.pi / 3)
+    corner = np.abs(ms.positions[2 * ms.n:, :2]).max(axis=0)
+    assert seg.bone_force(sim, [turn]) == pytest.approx(k * np.hypot(*corner), rel=1e-12)
+    # two segments split at x = 0: the bone triangles across the cut are torn, so the
+    # guards on them (the bone-to-fascia wedge and the whole prism) are off above them
+    n = ms.n
+    x = ms.positions[:n, 0]
+    lab = (x > 1e-9).astype(int)
+    left = (x < -1e-9)
+    seg.pose(sim, lab, [seg.Rigid(), seg.Rigid()])
+    across = np.flatnonzero((x[ms.triangles] > 1e-9).any(axis=1)
+                            & (x[ms.triangles] < 1e-9).any(axis=1))
+    rows = sim.unguarded.any(axis=1)
+    lower = np.sort(sim.guard[rows, :3] - 2 * n, axis=1)
+    assert len(across) == 2 * 8 and rows.sum() == 2 * len(across)
+    assert set(map(tuple, lower)) == set(map(tuple, np.sort(ms.triangles[across], axis=1)))
+    assert not sim.unguarded[:, :3].any() and sim.unguarded[rows, 3:].all()
+    assert left.any()
+    seg.pose(sim, np.zeros(n, int), [seg.Rigid()])  # all on one piece: none torn
+    assert not sim.unguarded.any()
+    seg.reset(sim)
+    assert not sim.unguarded.any() and np.array_equal(sim.anchor, sim.x0)
