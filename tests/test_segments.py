@@ -542,3 +542,128 @@ def test_bone_force_and_torn_guards_by_hand():
     assert not sim.unguarded.any()
     seg.reset(sim)
     assert not sim.unguarded.any() and np.array_equal(sim.anchor, sim.x0)
+
+
+class _Recorder:
+    """A stepper that records each step (its activations, the bone's pose, the state it
+    began from) and converges only in steps of ``converges_at`` of a frame or shorter."""
+
+    def __init__(self, h, log, sim, converges_at):
+        self.h, self.log, self.sim, self.converges_at = h, log, sim, converges_at
+        self.state = ("start", h)
+
+    def step(self, activations, carry=None):
+        from types import SimpleNamespace
+
+        began = self.state
+        self.log.append((self.h, float(activations[0]), began, float(self.sim.anchor[0, 0])))
+        self.state = ("after", self.h, float(activations[0]))
+        return SimpleNamespace(converged=self.h <= self.converges_at + 1e-12)
+
+
+def test_a_substep_that_does_not_converge_is_taken_again_in_halves():
+    seg = core.segments
+    ms, sim = _rigid_case()
+    lab = np.zeros(ms.n, int)
+    b0 = [seg.Rigid()]
+    b1 = [seg.Rigid(np.eye(3), np.array([0.4, 0.0, 0.0]))]
+    a0, a1 = np.array([0.0]), np.array([1.0])
+    x0 = float(sim.x0[0, 0])
+    for converges_at, want in ((1.0, [1.0]), (0.5, [1.0, 0.5, 1.0]),
+                               (0.25, [1.0, 0.5, 0.25, 0.5, 1.0, 0.75, 1.0]),
+                               (0.0, [1.0, 0.5, 0.25, 0.5, 1.0, 0.75, 1.0])):
+        log = []
+        top = _Recorder(1.0, log, sim, converges_at)
+        halves = [_Recorder(0.5, log, sim, converges_at), _Recorder(0.25, log, sim,
+                                                                   converges_at)]
+        solve, taken = seg._substep(sim, top, halves, lab, a0, a1, b0, b1, 0.0, 1.0)
+        # each step's activation is its end's fraction, the bone posed there
+        assert [a for _h, a, _b, _x in log] == want, converges_at
+        np.testing.assert_allclose([x - x0 for *_r, x in log], np.array(want) * 0.4,
+                                   atol=1e-12)
+        assert taken == {1.0: 1, 0.5: 2, 0.25: 4, 0.0: 4}[converges_at]
+        assert solve.converged == (converges_at > 0)
+        if converges_at < 1.0:
+            # the halves begin where the failed step began, the frame goes on from the last
+            assert log[1][2] == ("start", 1.0) and top.state == halves[0].state
+            assert top.state[2] == 1.0
+    seg.reset(sim)
+
+
+def test_a_bakes_refinement_steppers_halve_the_step(monkeypatch):
+    seg, simulation = core.segments, core.simulation
+    made = []
+
+    class Recording(simulation.Stepper):
+        def __init__(self, sim, h, *args, **kwargs):
+            made.append(self)
+            super().__init__(sim, h, *args, **kwargs)
+
+    monkeypatch.setattr(simulation, "Stepper", Recording)
+    ms, sim = _rigid_case()
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1 * MM]))
+    frames = list(seg.animate(sim, None, [everything], lambda f: [lift], [1], fps=10,
+                              substeps=2))
+    assert len(frames) == 1 and frames[0].solve.converged
+    np.testing.assert_allclose([s.h for s in made], [1 / 20, 1 / 40, 1 / 80], rtol=1e-12)
+    k = float(np.median(ms.stiffness))
+    assert all(s.force_scale == pytest.approx(k * 1 * MM, rel=1e-9) for s in made)
+    np.testing.assert_allclose(frames[0].skin, lift.apply(ms.positions[:ms.n]), atol=1e-4 * MM)
+    with pytest.raises(core.errors.FaceTissueError, match="positive frame rate"):
+        list(seg.animate(sim, None, [everything], lambda f: [lift], [1], fps=0))
+    with pytest.raises(core.errors.FaceTissueError, match="at least one substep"):
+        list(seg.animate(sim, None, [everything], lambda f: [lift], [1], substeps=0))
+    assert list(seg.animate(sim, None, [everything], lambda f: [lift], [])) == []
+
+
+def _folding(monkeypatch, sim, folds):
+    """The first ``folds`` increments' starts fold a prism (as a bone's move too fast for
+    the tissue does): no start, and the tissue where it is folds too."""
+    seg = core.segments
+    real_start, real_energy = seg._start, sim.energy
+    state = {"calls": 0, "fold": False, "at": []}
+
+    def start(sim_, x, rigid, a, lu, labels):
+        state["calls"] += 1
+        state["fold"] = state["calls"] <= folds
+        state["at"].append(float(sim_.anchor[2 * sim_.n, 2] - sim_.x0[2 * sim_.n, 2]))
+        return None if state["fold"] else real_start(sim_, x, rigid, a, lu, labels)
+
+    def energy(x, a, *args, **kwargs):
+        if state["fold"] and not args and not kwargs:
+            state["fold"] = False
+            return np.inf
+        return real_energy(x, a, *args, **kwargs)
+
+    monkeypatch.setattr(seg, "_start", start)
+    monkeypatch.setattr(sim, "energy", energy)
+    return state
+
+
+def test_a_folding_increment_is_halved_then_lengthened_again(monkeypatch):
+    seg = core.segments
+    ms, sim = _rigid_case()
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1 * MM]))
+    state = _folding(monkeypatch, sim, folds=2)
+    p = seg.predict(sim, [everything], [lift], increments=4)
+    # a quarter folds, an eighth folds, a sixteenth goes; then an eighth, then quarters
+    np.testing.assert_allclose(np.array(state["at"]) / MM,
+                               [0.25, 0.125, 0.0625, 0.1875, 0.4375, 0.6875, 0.9375, 1.0],
+                               atol=1e-12)
+    assert p.increments == 6 and p.converged
+    np.testing.assert_allclose(p.skin, lift.apply(ms.positions[:ms.n]), atol=1e-4 * MM)
+
+
+def test_a_move_that_folds_even_in_the_smallest_increments_is_refused(monkeypatch):
+    seg = core.segments
+    ms, sim = _rigid_case()
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1 * MM]))
+    state = _folding(monkeypatch, sim, folds=10 ** 6)
+    # halved from the whole move down to 1 / (4 x 64) of it, and no further
+    with pytest.raises(core.errors.FaceTissueError, match=r"folds a prism at 0\.4% of the way"):
+        seg.predict(sim, [everything], [lift], increments=1)
+    assert len(state["at"]) == 9
+    assert np.array_equal(sim.anchor, sim.x0)  # the model back at rest

@@ -147,3 +147,137 @@ def test_couch_touching_the_head_is_not_skin_or_bone():
     far = ~ph.near_features(result.skin.vertices.astype(np.float64))
     # where the plate presses on the head the skin follows the plate's face
     assert np.median(d[far]) < 0.5
+
+
+# -- small exact cases (hand-computed truth) ---------------------------------------------------
+
+def _cube(lo=0.0, side=2.0):
+    """A closed cube, outward (right-hand) winding, of ``side``: volume side^3."""
+    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * side + lo
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    f = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], np.int32)
+    return v, f
+
+
+def test_extent_crop_and_region_by_hand():
+    s = core.surfaces
+    rows = np.array([[0, 0, 1, 1, 0, 0, 0, 0], [0] * 8, [1, 0, 0, 0, 0, 0, 0, 1],
+                     [0, 0, 0, 0, 0, 0, 1, 0]], bool)
+    # [first - 1, last + 2) clipped to [0, 8]; nothing: [0, 0)
+    np.testing.assert_array_equal(s._extent(rows, 8), [[1, 5], [0, 0], [0, 8], [5, 8]])
+    r = s._Region(slice(0, 4), s._extent(rows, 8), np.array([[2, 4], [0, 0], [1, 3], [0, 6]]),
+                  0)
+    assert r.crop(0, 0) == (slice(1, 5), slice(2, 4))
+    assert r.crop(0, 3) == (slice(0, 8), slice(0, 6))
+    assert r.crop(1, 1) == (slice(0, 0), slice(0, 0))
+    assert r.crop(1, 2) == (slice(0, 8), slice(1, 3))
+    # a 3 x 3 x 3 block of bone in an 8^3 scan: 6 faces of 9 voxel edges crossed, about two
+    # triangles a vertex; its slices and a voxel of margin each side
+    hu = np.full((8, 8, 8), -1000, np.int16)
+    hu[2:5, 3:6, 1:4] = 1000
+    reg = s._region(hu, 0.0, None)
+    assert reg.estimated_faces == 2 * 54
+    assert reg.slices == slice(1, 6)
+    np.testing.assert_array_equal(reg.rows[2:5], [[2, 7]] * 3)
+    np.testing.assert_array_equal(reg.cols[2:5], [[0, 5]] * 3)
+    assert not reg.rows[[0, 1, 5, 6, 7]].any()
+    assert s._region(hu, 1000.0, None) is None  # nothing above the threshold
+    # across slabs: a block on both sides of a slab's border counts its crossings once
+    tall = np.full((2 * s.SLAB_SLICES, 4, 4), -1000, np.int16)
+    tall[s.SLAB_SLICES - 2:s.SLAB_SLICES + 2, 1:3, 1:3] = 1000  # 4 x 2 x 2
+    reg = s._region(tall, 0.0, None)
+    assert reg.estimated_faces == 2 * (2 * 4 + 4 * 8)
+    assert reg.slices == slice(s.SLAB_SLICES - 3, s.SLAB_SLICES + 3)
+
+
+def test_body_region_fine_picks_its_voxels():
+    coarse = np.arange(3 * 3 * 3).reshape(3, 3, 3)
+    b = core.surfaces.BodyRegion(coarse)
+    # voxel (i, j, k) lies in block (i // 2, j // 2, k // 2)
+    i, j, k = np.indices((6, 6, 6))
+    full = coarse[i // 2, j // 2, k // 2]
+    for s, e, rows, cols in ((0, 5, slice(0, 6), slice(0, 6)), (1, 4, slice(1, 4), slice(3, 6)),
+                             (3, 3, slice(2, 5), slice(1, 2)), (5, 5, slice(5, 6), slice(0, 3))):
+        np.testing.assert_array_equal(b.fine(s, e, rows, cols), full[s:e + 1, rows, cols])
+
+
+def test_enclosed_air_is_filled_within_a_slice():
+    s = core.surfaces
+    f = np.full((2, 7, 7), 500.0, np.float32)
+    f[:, 2:5, 2:5] = -800.0  # a 3 x 3 hole each slice, enclosed
+    f[0, 3, 3] = 100.0  # at the threshold's level: air (<=)
+    f[1, 0, 3] = -800.0  # air on the slice's edge: outside
+    f[1, 6, 6] = -800.0
+    n = s._fill_enclosed_air(f, 100.0, s._Buffers())
+    assert n == 18
+    assert (f[:, 2:5, 2:5] == 101.0).all()
+    assert f[1, 0, 3] == -800.0 and f[1, 6, 6] == -800.0
+    none = np.full((1, 4, 4), 500.0, np.float32)
+    assert s._fill_enclosed_air(none, 100.0, s._Buffers()) == 0
+
+
+def test_mesh_pieces_volumes_and_welds_by_hand():
+    s = core.surfaces
+    v, f = _cube(lo=100.0, side=2.0)  # far from the origin: about its own centre
+    n, lab = s._components(len(v), f)
+    assert n == 1 and (lab == 0).all()
+    np.testing.assert_allclose(s.signed_volumes(v, f, lab, 1), [8.0], rtol=1e-12)
+    np.testing.assert_allclose(s.signed_volumes(v, f[:, [0, 2, 1]], lab, 1), [-8.0], rtol=1e-12)
+    # two cubes, the second of side 1
+    v2, f2 = _cube(lo=-50.0, side=1.0)
+    both_v, both_f = np.concatenate([v, v2]), np.concatenate([f, f2 + 8])
+    n, lab = s._components(len(both_v), both_f)
+    assert n == 2
+    np.testing.assert_allclose(np.sort(s.signed_volumes(both_v, both_f, lab, 2)), [1.0, 8.0],
+                               rtol=1e-12)
+    # outer only: kept if it encloses a fifth of the largest (8) or more
+    vs, fs = _cube(lo=-50.0, side=1.6 ** (1 / 3) * 1.0001)  # just over a fifth of 8: kept
+    out = s._remove_small_pieces(np.concatenate([v, vs]), np.concatenate([f, fs + 8]), True, 0)
+    assert out[2] == 0
+    vs, fs = _cube(lo=-50.0, side=1.6 ** (1 / 3) * 0.9999)
+    out = s._remove_small_pieces(np.concatenate([v, vs]), np.concatenate([f, fs + 8]), True, 0)
+    assert out[2] == 1 and len(out[0]) == 8 and out[1].max() == 7
+    # not outer only: pieces of under 64 triangles go (a cube has 12), whatever the share
+    out = s._remove_small_pieces(both_v, both_f, False, 0.0)
+    assert out[2] == 2 and len(out[1]) == 0
+    # open edges: a lone triangle's three corners; a closed cube has none
+    assert len(s._border_vertices(f)) == 0
+    np.testing.assert_array_equal(s._border_vertices(np.array([[4, 9, 7]])), [4, 7, 9])
+    np.testing.assert_array_equal(s._border_vertices(np.array([[0, 1, 2], [0, 2, 3]])),
+                                  [0, 1, 2, 3])
+    # two triangles sharing an edge whose copies differ in the last bits: welded
+    pts = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 1], [0, 1, 0.0], [0, 0, 1], [0, 1, 1]], float)
+    pts[3] += 5e-5
+    tri = np.array([[0, 1, 2], [3, 5, 4]])
+    wv, wf = s._merge_close(pts, tri, np.arange(6), 1e-4)
+    assert len(wv) == 4 and len(s._border_vertices(wf)) == 4 and len(wf) == 2
+    wv, wf = s._merge_close(pts, tri, np.arange(6), 4e-5)  # the copy too far: kept apart
+    assert len(wv) == 5
+    # a triangle collapsed by the weld is dropped, and its vertex no more used
+    flat = np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1e-5], [0, 1, 0]], float)
+    wv, wf = s._merge_close(flat, np.array([[0, 1, 2], [0, 1, 3]]), np.arange(4), 1e-4)
+    assert len(wf) == 1 and len(wv) == 3
+    # a slab seam: only the vertices on the shared planes are welded
+    pts2 = pts.copy()
+    pts2[:, 0] = [3, 3, 3, 3, 3, 4]
+    pts2[3] = pts2[1] + [0, 5e-5, 0]
+    wv, wf = s._weld_planes(pts2, tri, np.array([3.0], np.float32))
+    assert len(wv) == 4
+    wv, wf = s._weld_planes(pts2, tri, np.array([4.0], np.float32))
+    assert len(wv) == 6
+
+
+def test_decimate_and_axial_first_by_hand():
+    s = core.surfaces
+    v, f = _cube()
+    assert s.decimate(v, f, 0)[1] is f and s.decimate(v, f, 12)[1] is f
+    assert s.decimate(v, f, 13)[1] is f
+    hu = np.arange(24).reshape(2, 3, 4)
+    a = np.zeros((4, 4))
+    a[0, 0], a[1, 1], a[2, 2], a[3, 3] = 1.0, 1.0, 1.0, 1.0
+    view, affine = s._axial_first(core.volume.Volume(hu, a, "z last"))
+    assert view.shape == (4, 2, 3) and view[1, 0, 2] == hu[0, 2, 1]
+    np.testing.assert_array_equal(affine[:3, :3], [[0, 1, 0], [0, 0, 1], [1, 0, 0]])
+    a2 = np.diag([1.0, 1.0, 1.0, 1.0])[[1, 2, 0, 3]]  # axis 0 along world z already
+    view, affine = s._axial_first(core.volume.Volume(hu, a2, "z first"))
+    assert view.shape == (2, 3, 4) and np.array_equal(affine, a2)
