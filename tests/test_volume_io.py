@@ -243,11 +243,11 @@ def test_tiff_voxel_sizes_in_microns_and_centimetres(tmp_path):
 
     data = np.full((3, 4, 5), -500, np.int16)
     p = tmp_path / "um.tif"
-    # 2 pixels per micron: 0.5 um = 0.0005 mm; slices 0.25 (the unit's) apart
-    tifffile.imwrite(str(p), data, imagej=True, resolution=(2.0, 2.0),
+    # a pixel per 100 microns: 0.1 mm; slices 0.25 (the unit's) apart
+    tifffile.imwrite(str(p), data, imagej=True, resolution=(0.01, 0.01),
                      metadata={"spacing": 0.25, "unit": "um", "axes": "ZYX"})
     vol = load(p)
-    np.testing.assert_allclose(vol.spacing_mm, [0.25, 0.0005, 0.0005], rtol=1e-6)
+    np.testing.assert_allclose(vol.spacing_mm, [0.25, 0.1, 0.1], rtol=1e-6)
     assert not any("assuming 1 mm" in n for n in vol.notes)
     p = tmp_path / "cm.tif"
     tifffile.imwrite(str(p), data, resolution=(40.0, 40.0), resolutionunit="CENTIMETER")
@@ -264,13 +264,14 @@ def test_nifti_without_a_scale_or_a_frame(tmp_path):
 
     raw = np.zeros((4, 3, 2), np.uint16)
     raw[0] = 2000  # raw unsigned CT numbers, air at 0
-    img = nib.Nifti1Image(raw, np.diag([-2.0, -1.0, 0.5, 1.0]))
-    img.header.set_slope_inter(0.0, np.nan)  # no scale: 1 and 0
-    img.header["sform_code"] = img.header["qform_code"] = 0
+    img = nib.Nifti1Image(raw, None)  # no frame: voxel sizes only
+    img.header.set_zooms((2.0, 1.0, 0.5))
+    img.header["scl_slope"], img.header["scl_inter"] = 0.0, np.nan  # no scale: 1 and 0
     nib.save(img, str(tmp_path / "a.nii"))
     vol = load(tmp_path / "a.nii")
     np.testing.assert_array_equal(vol.hu, raw.transpose(2, 1, 0).astype(np.int32) - 1024)
     assert any("no sform or qform" in n for n in vol.notes)
+    np.testing.assert_allclose(vol.spacing_mm, [0.5, 1.0, 2.0])
     # a single-volume 4D file is a 3D one; two volumes are not
     nib.save(nib.Nifti1Image(raw[..., None].astype(np.int16) - 1000, np.eye(4)),
              str(tmp_path / "b.nii"))
