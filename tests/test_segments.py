@@ -443,7 +443,17 @@ def test_jaw_poses_move_the_mandible_their_way():
 
 
 def test_small_rigid_helpers_exactly():
+    from scipy.spatial.transform import Rotation
+
     seg = core.segments
+    # an Empty's matrix, turned any way and scaled: its rotation (a determinant of 1 in
+    # floating point may be a hair under 1: no mirror)
+    for r in Rotation.random(20, random_state=4).as_matrix():
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = 1.5 * r, (1.0, 2.0, 3.0)
+        got = seg.Rigid.from_matrix(m)
+        np.testing.assert_allclose(got.rotation, r, atol=1e-12)
+        np.testing.assert_array_equal(got.translation, [1.0, 2.0, 3.0])
     shift = seg.Rigid(np.eye(3), np.array([3.0, -6.0, 9.0]))
     assert shift.angle() == 0.0 and not shift.is_identity() and seg.Rigid().is_identity()
     np.testing.assert_allclose(shift.part(1 / 3).translation, [1.0, -2.0, 3.0], atol=1e-15)
@@ -491,24 +501,28 @@ def test_labels_carry_and_flips_by_hand():
     # one turned exactly 90 degrees is; a degenerate one never
     rest = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0]])
     tri = np.array([[0, 1, 2], [3, 4, 5]])
+    real_flipped = seg.flipped_triangles
+
+    def flipped(r, now, *args):  # the same, away from the origin (a corner is no normal)
+        return real_flipped(r + [0.5, 0.3, 0.2], now + [0.5, 0.3, 0.2], *args)
     over = rest.copy()
     over[2, 1] = -1.0
-    np.testing.assert_array_equal(seg.flipped_triangles(rest, over, tri), [True, False])
-    np.testing.assert_array_equal(seg.flipped_triangles(rest, rest, tri), [False, False])
+    np.testing.assert_array_equal(flipped(rest, over, tri), [True, False])
+    np.testing.assert_array_equal(flipped(rest, rest, tri), [False, False])
     side = rest.copy()
     side[2] = (0.0, 0.0, 1.0)  # normal now -y: 90 degrees from +z
-    assert seg.flipped_triangles(rest, side, tri)[0]
+    assert flipped(rest, side, tri)[0]
     side[2] = (0.0, 0.01, 1.0)  # just under 90: no flip
-    assert not seg.flipped_triangles(rest, side, tri)[0]
+    assert not flipped(rest, side, tri)[0]
     turn = seg.Rigid.about([0, 0, 0], (1.0, 0.0, 0.0), np.pi)
     turned = turn.apply(rest)
     lab = np.array([0, 0, 0, -1, -1, -1])
-    assert seg.flipped_triangles(rest, turned, tri)[0]
-    assert not seg.flipped_triangles(rest, turned, tri, lab, [turn]).any()
+    assert flipped(rest, turned, tri)[0]
+    assert not flipped(rest, turned, tri, lab, [turn]).any()
     # the majority: two of three corners on the turned bone decide
     for lab in ([0, 0, -1, -1, -1, -1], [0, -1, 0, -1, -1, -1], [-1, 0, 0, -1, -1, -1]):
-        assert not seg.flipped_triangles(rest, turned, tri, np.array(lab), [turn])[0], lab
-    assert seg.flipped_triangles(rest, turned, tri, np.array([0, -1, -1, 0, 0, 0]), [turn])[0]
+        assert not flipped(rest, turned, tri, np.array(lab), [turn])[0], lab
+    assert flipped(rest, turned, tri, np.array([0, -1, -1, 0, 0, 0]), [turn])[0]
 
 
 def test_bone_force_and_torn_guards_by_hand():
@@ -667,3 +681,35 @@ def test_a_move_that_folds_even_in_the_smallest_increments_is_refused(monkeypatc
         seg.predict(sim, [everything], [lift], increments=1)
     assert len(state["at"]) == 9
     assert np.array_equal(sim.anchor, sim.x0)  # the model back at rest
+
+
+def test_a_bakes_substeps_split_each_frame(monkeypatch):
+    """Each frame in ``substeps`` equal steps, each taken again in halves when it does
+    not converge: the activations at each step's end, the frames' progress."""
+    from types import SimpleNamespace
+
+    from test_simulation import a_muscle
+
+    seg, simulation = core.segments, core.simulation
+    log = []
+
+    class Stepper:  # converges only in half steps
+        def __init__(self, sim, h):
+            self.h, self.state = h, None
+
+        def step(self, activations, carry=None):
+            log.append((self.h, float(activations[0])))
+            return SimpleNamespace(converged=self.h < 1 / 20 - 1e-12, skin=np.zeros((1, 3)))
+
+    monkeypatch.setattr(simulation, "Stepper", Stepper)
+    ms = core.mass_spring.build(slab(5))
+    sim = core.simulation.Simulation(ms, [a_muscle(ms)], plane_nearest(-0.0005))
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    frames = list(seg.animate(sim, lambda f: {"test": f / 4}, [everything],
+                              lambda f: [seg.Rigid()], [0, 4], fps=10, substeps=2))
+    assert [f.fraction for f in frames] == [0.5, 1.0]
+    assert [f.message for f in frames] == ["frame 0 (1 of 2)", "frame 4 (2 of 2)"]
+    assert all(f.solve.converged and f.solve.substeps == 4 for f in frames)
+    # the second frame: 0 to 1 in two substeps, each failing at its whole length
+    np.testing.assert_allclose(log[6:], [(1 / 20, 0.5), (1 / 40, 0.25), (1 / 40, 0.5),
+                                         (1 / 20, 1.0), (1 / 40, 0.75), (1 / 40, 1.0)])

@@ -377,3 +377,94 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
     rest, opened = (np.linalg.norm(x[13] - x[14]) / MM for x in (ms.positions, up))
     print(f"the lips part: gap {rest:.1f} -> {opened:.1f} mm under mouthUpperUp")
     assert rest == pytest.approx(5.8, abs=0.1) and opened == pytest.approx(12.4, abs=1.0)
+
+
+# -- the energy by hand and its derivatives by differences -------------------------------------
+
+def _pressed(ms, seed=5):
+    """Positions with every term of the energy at work on a 5 x 5 slab: a middle node
+    pushed 4 mm down (behind an exo-surface at 1.5 mm), a skin node pushed 3.2 mm down
+    (its wedges' corners under half their rest: the folding guard), one skin node 1 mm
+    aside (its springs past the biphasic strain), a little noise everywhere."""
+    rng = np.random.default_rng(seed)
+    x = ms.positions + rng.normal(size=ms.positions.shape) * 1e-4 * ~ms.fixed[:, None]
+    n = ms.n
+    x[n + 12, 2] -= 4e-3
+    x[6, 2] -= 3.2e-3
+    x[18, 0] += 1e-3
+    return x
+
+
+def test_the_energy_by_hand():
+    """Springs (biphasic past 15% strain) and volumes from the model's own rest lengths,
+    stiffnesses and rest volumes; a load, and the implicit Euler terms."""
+    msm = core.mass_spring
+    ms = build(slab(5, bump=0.0005))
+    sim = core.simulation.Simulation(ms)
+    x = _pressed(ms)
+    d = np.linalg.norm(x[ms.springs[:, 1]] - x[ms.springs[:, 0]], axis=1)
+    e = d - ms.rest_length
+    k, beta, ec = ms.stiffness, ms.stiffness * ms.biphasic_factor, 0.15 * ms.rest_length
+    over = e > ec
+    assert over.sum() >= 1 and (~over).sum() > 10 and ms.biphasic_factor == 4.0
+    springs = np.where(over, 0.5 * k * ec ** 2 + k * ec * (e - ec) + 0.5 * beta * (e - ec) ** 2,
+                       0.5 * k * e ** 2).sum()
+    dv = msm.wedge_volumes(x, ms.wedges) - ms.rest_volume
+    kv = ms.volume_constant / msm.volume_scale(ms.rest_volume)
+    volumes = 0.5 * np.sum(kv * dv ** 2)
+    a = np.zeros(0)
+    assert sim.energy(x, a, guarded=False) == pytest.approx(springs + volumes, rel=1e-12)
+    # the load's work and the step's inertia and damping, by hand
+    rng = np.random.default_rng(9)
+    load = rng.normal(size=x.shape) * 1e-3
+    h, xn, y = 2e-3, x + rng.normal(size=x.shape) * 1e-5, x + rng.normal(size=x.shape) * 1e-5
+    extra = (-np.sum(load * (x - ms.positions))
+             + 0.5 / h ** 2 * np.sum(ms.masses[:, None] * (x - y) ** 2)
+             + 0.5 * ms.damping / h * np.sum((x - xn) ** 2))
+    got = sim.energy(x, a, load, inertia=(h, xn, y), guarded=False) - (springs + volumes)
+    assert got == pytest.approx(extra, rel=1e-9)
+    # a rigid move leaves it all (and the guard) unchanged
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    moved = x @ r.T + [0.01, -0.02, 0.03]
+    assert sim.energy(moved, a) == pytest.approx(sim.energy(x, a), rel=1e-9)
+    assert sim.energy(x, a) > sim.energy(x, a, guarded=False)  # the guard is at work
+
+
+def test_the_gradient_and_hessian_are_the_energys_derivatives():
+    """Every term at once (springs past the biphasic strain, volumes, a muscle, the
+    folding guard, the exo-surface's contact, a load, the step's inertia): central
+    differences of the energy against the gradient, of the gradient against the
+    Hessian-vector product."""
+    ms = build(slab(5, bump=0.0005))
+    sim = core.simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(0.0015))
+    x = _pressed(ms)
+    a = np.array([0.7])
+    rng = np.random.default_rng(11)
+    load = rng.normal(size=x.shape) * 1e-3
+    h = 2e-3
+    inertia = (h, x + rng.normal(size=x.shape) * 1e-5, x + rng.normal(size=x.shape) * 1e-5)
+    e, g, contact = sim.energy(x, a, load, gradient=True, inertia=inertia)
+    assert contact is not None and sim._guard(x)[1].shape[0] > 0
+    assert len(sim.muscles.nodes) and np.isfinite(e)
+    free = ~ms.fixed[:, None]
+    for seed in (1, 2):
+        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-8 * free
+        numeric = (sim.energy(x + dx, a, load, inertia=inertia)
+                   - sim.energy(x - dx, a, load, inertia=inertia)) / 2
+        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
+        g_plus = sim.energy(x + dx, a, load, gradient=True, inertia=inertia)[1]
+        g_minus = sim.energy(x - dx, a, load, gradient=True, inertia=inertia)[1]
+        diag = ms.masses / h ** 2 + ms.damping / h
+        hv = sim._operator(x, a, contact, diag)(dx[sim.free].ravel())
+        want = ((g_plus - g_minus) / 2)[sim.free].ravel()
+        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    # the gradient is zero on the fixed (bone) nodes
+    assert not g[ms.fixed].any()
+    # at rest, with nothing pushed: the assembled Hessian (the preconditioner) is exact
+    e0, g0, c0 = sim.energy(ms.positions, a, gradient=True)
+    v = np.random.default_rng(3).normal(size=sim.dofs)
+    exact = sim._operator(ms.positions, a, c0, None)(v)
+    assembled = sim.hessian(ms.positions, a, c0) @ v
+    np.testing.assert_allclose(assembled, exact, atol=1e-6 * np.abs(exact).max())
