@@ -23,6 +23,119 @@ def _distances_mm(a, b):
     return cKDTree(b.vertices).query(a.vertices)[0] * 1000
 
 
+# -- small exact cases (hand-computed truth) ---------------------------------------------------
+
+def _hist(air, tissue, counts=(1, 2, 3, 4, 5, 6, 7, 8), lo=0.0, hi=8.0):
+    return core.levels.Histogram(np.array(counts), lo, hi, 0.5 * (air + tissue), air, tissue)
+
+
+def test_the_line_through_the_two_peaks_by_hand():
+    h = _hist(150.0, 774.0)  # -1000 HU at 150, 40 HU at 774: 0.6 per HU, offset 750
+    assert h.level(-1000.0) == pytest.approx(150.0, abs=1e-12)
+    assert h.level(40.0) == pytest.approx(774.0, abs=1e-12)
+    assert h.level(300.0) == pytest.approx(930.0, abs=1e-12)
+    assert h.level(-300.0) == pytest.approx(570.0, abs=1e-12)
+    np.testing.assert_allclose(h.to_hu([150.0, 774.0, 930.0, 0.0]), [-1000.0, 40.0, 300.0, -1250.0],
+                               atol=1e-9)
+    np.testing.assert_allclose(h.centres, [0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5, 7.5], atol=1e-15)
+    np.testing.assert_allclose(_hist(0.0, 1.0, (1, 1, 1, 1), -2.0, 6.0).centres, [-1, 1, 3, 5],
+                               atol=1e-15)
+    c, lo, hi = h.shown(False, bins=4)
+    np.testing.assert_array_equal(c, [3, 7, 11, 15])
+    assert (lo, hi) == (0.0, 8.0)
+    c, lo, hi = h.shown(True, bins=2)
+    np.testing.assert_array_equal(c, [10, 26])
+    assert lo == pytest.approx(-1250.0, abs=1e-9) and hi == pytest.approx(
+        -1000 + (8 - 150) / 0.6, abs=1e-9)
+    full = core.levels.Histogram(np.ones(512, np.int64), 0.0, 1.0, 0.5, 0.1, 0.9)
+    assert len(full.shown(False)[0]) == 128  # the panel's picture: 128 bars
+
+
+def test_what_looks_like_hu_by_hand():
+    # air within 150 of -1000 and soft tissue within 100 of 40, the ends included
+    for air, tissue, want in ((-1000, 40, True), (-1150, 40, True), (-850, 40, True),
+                              (-1000, 140, True), (-1000, -60, True), (-1151, 40, False),
+                              (-849, 40, False), (-1000, 141, False), (-1000, -61, False),
+                              (150, 774, False)):
+        assert _hist(float(air), float(tissue)).looks_like_hu() is want, (air, tissue)
+
+
+def test_assess_reasons_by_hand():
+    lv, vol_ = core.levels, core.volume.Volume
+    hu = np.zeros((2, 2, 2), np.int16)
+
+    def vol(calibrated, calibration=""):
+        return vol_(hu, np.eye(4), "v", calibrated=calibrated, calibration=calibration)
+
+    hu_like, other = _hist(-1000.0, 40.0), _hist(150.0, 774.0)
+    assert lv.assess(vol(False, "cone-beam"), hu_like) == (False, "cone-beam")
+    assert lv.assess(vol(None), None) == (False, "its histogram has no air and body apart")
+    assert lv.assess(vol(True, "RescaleType HU"), None) == (True, "RescaleType HU")
+    assert lv.assess(vol(None), hu_like) == (True, "air and soft tissue where HU puts them")
+    assert lv.assess(vol(True, "RescaleType HU"), other) == (
+        False, "its air peak is at 150 and its soft tissue at 774, not near -1000 and 40 HU")
+    with pytest.raises(core.errors.FaceTissueError, match="'HU' or 'AUTO', not 'hu'"):
+        lv.choose_levels(vol(None), 300.0, -300.0, 'hu')
+
+
+def _two_peaks(air=100, tissue=700, top=1500, padding=None, shape=(10, 10, 10)):
+    """60% of the voxels at ``air``, 30% at ``tissue``, 10% spread up to ``top``."""
+    n = int(np.prod(shape))
+    v = np.full(n, float(air))
+    v[:int(0.3 * n)] = tissue
+    v[int(0.3 * n):int(0.4 * n)] = np.linspace(air, top, int(0.1 * n))
+    if padding is not None:
+        v[-int(0.2 * n):] = padding
+    return core.volume.Volume(v.reshape(shape).astype(np.int16), np.eye(4) * 0.001, "p.nrrd",
+                              calibrated=False, calibration="a test")
+
+
+def test_histogram_peaks_of_a_two_valued_scan():
+    lv = core.levels
+    h = lv.histogram(_two_peaks())
+    w = (h.hi - h.lo) / 512
+    # 512 bins from the 0.05th to the 99.95th percentile (the top voxel out)
+    assert len(h.counts) == 512 and h.counts.sum() == 999
+    # the top two voxels 1485 and 1500 (the spread's last steps): 99.95% half way between
+    assert h.lo == pytest.approx(100.0) and h.hi == pytest.approx(1492.5, abs=0.01)
+    # the peaks' bins: the first (air), and two below the one holding 700 (the 5-bin
+    # smoothing spreads the spike over 5 equal bins: the first of them wins)
+    assert abs(h.air - (100 + w / 2)) < 0.1 * w
+    assert abs(h.tissue - (700 - 2 * w)) < w
+    assert h.air < h.split < h.tissue
+    levels = lv.choose_levels(_two_peaks(), 300.0, -300.0, 'AUTO')
+    # -1000 HU at 100 and 40 at 700: 300 HU at 100 + 1300 * 600 / 1040 = 850
+    assert levels.auto and not levels.calibrated
+    assert levels.bone == pytest.approx(850.0, abs=3 * w) and levels.skin == pytest.approx(
+        100 + 700 * 600 / 1040, abs=3 * w)
+    # tagged padding (stored -2000) is left out: the same peaks
+    padded = _two_peaks(padding=-2000)
+    padded.padding_value = -2000.0
+    p = lv.histogram(padded)
+    assert p.lo >= 100 - 1e-9 and 798 <= p.counts.sum() <= 800
+    assert p.air == pytest.approx(h.air, abs=w) and p.tissue == pytest.approx(h.tissue, abs=w)
+    # a body of under 1% of the scan has no peak above the split; 1% has
+    for body, want in ((9, None), (10, 1000.0)):
+        # air: 0 and 1, and a little 2 to 20 (no padding's lone value, an Otsu split
+        # above it); the body at 1000
+        values = (np.arange(1000) % 2).astype(np.int16)
+        values[body:body + 10] = np.arange(1, 11) * 2
+        values[:body] = 1000
+        h = lv.histogram(core.volume.Volume(values.reshape(10, 10, 10), np.eye(4), "body"))
+        assert (h if h is None else h.tissue) == pytest.approx(want, abs=4), body
+
+
+def test_untagged_padding_by_hand():
+    up = core.levels.untagged_padding
+    rest = np.linspace(0.0, 100.0, 98)
+    # 2 of 100 at -10: 2% of the scan, 10 below the rest (a tenth of its span 100)
+    assert up(np.r_[-10.0, -10.0, rest]) == -10.0
+    assert np.isnan(up(np.r_[-9.9, -9.9, rest]))  # the gap too small
+    assert np.isnan(up(np.r_[-10.0, rest, 50.0]))  # 1% only
+    assert np.isnan(up(np.full(50, -10.0)))  # nothing above it
+    assert up(np.r_[np.full(30, -500.0), rest]) == -500.0
+
+
 @pytest.fixture(scope="module")
 def phantom_2mm():
     phantom = core.phantom.HeadPhantom(spacing=(2.0, 1.5, 1.5))
@@ -242,114 +355,3 @@ def test_a_big_scan_is_sampled_within_the_histograms_budget():
     n = lv._sample(big).size
     assert lv.SAMPLE_VOXELS / 27 < n <= lv.SAMPLE_VOXELS  # a lattice stride of 3: 134^3
     assert lv._sample(np.zeros((10, 10, 10), np.int16)).size == 1000  # small: every voxel
-
-
-# -- small exact cases (hand-computed truth) ---------------------------------------------------
-
-def _hist(air, tissue, counts=(1, 2, 3, 4, 5, 6, 7, 8), lo=0.0, hi=8.0):
-    return core.levels.Histogram(np.array(counts), lo, hi, 0.5 * (air + tissue), air, tissue)
-
-
-def test_the_line_through_the_two_peaks_by_hand():
-    h = _hist(150.0, 774.0)  # -1000 HU at 150, 40 HU at 774: 0.6 per HU, offset 750
-    assert h.level(-1000.0) == pytest.approx(150.0, abs=1e-12)
-    assert h.level(40.0) == pytest.approx(774.0, abs=1e-12)
-    assert h.level(300.0) == pytest.approx(930.0, abs=1e-12)
-    assert h.level(-300.0) == pytest.approx(570.0, abs=1e-12)
-    np.testing.assert_allclose(h.to_hu([150.0, 774.0, 930.0, 0.0]), [-1000.0, 40.0, 300.0, -1250.0],
-                               atol=1e-9)
-    np.testing.assert_allclose(h.centres, [0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5, 7.5], atol=1e-15)
-    c, lo, hi = h.shown(False, bins=4)
-    np.testing.assert_array_equal(c, [3, 7, 11, 15])
-    assert (lo, hi) == (0.0, 8.0)
-    c, lo, hi = h.shown(True, bins=2)
-    np.testing.assert_array_equal(c, [10, 26])
-    assert lo == pytest.approx(-1250.0, abs=1e-9) and hi == pytest.approx(
-        -1000 + (8 - 150) / 0.6, abs=1e-9)
-    full = core.levels.Histogram(np.ones(512, np.int64), 0.0, 1.0, 0.5, 0.1, 0.9)
-    assert len(full.shown(False)[0]) == 128  # the panel's picture: 128 bars
-
-
-def test_what_looks_like_hu_by_hand():
-    # air within 150 of -1000 and soft tissue within 100 of 40, the ends included
-    for air, tissue, want in ((-1000, 40, True), (-1150, 40, True), (-850, 40, True),
-                              (-1000, 140, True), (-1000, -60, True), (-1151, 40, False),
-                              (-849, 40, False), (-1000, 141, False), (-1000, -61, False),
-                              (150, 774, False)):
-        assert _hist(float(air), float(tissue)).looks_like_hu() is want, (air, tissue)
-
-
-def test_assess_reasons_by_hand():
-    lv, vol_ = core.levels, core.volume.Volume
-    hu = np.zeros((2, 2, 2), np.int16)
-
-    def vol(calibrated, calibration=""):
-        return vol_(hu, np.eye(4), "v", calibrated=calibrated, calibration=calibration)
-
-    hu_like, other = _hist(-1000.0, 40.0), _hist(150.0, 774.0)
-    assert lv.assess(vol(False, "cone-beam"), hu_like) == (False, "cone-beam")
-    assert lv.assess(vol(None), None) == (False, "its histogram has no air and body apart")
-    assert lv.assess(vol(True, "RescaleType HU"), None) == (True, "RescaleType HU")
-    assert lv.assess(vol(None), hu_like) == (True, "air and soft tissue where HU puts them")
-    assert lv.assess(vol(True, "RescaleType HU"), other) == (
-        False, "its air peak is at 150 and its soft tissue at 774, not near -1000 and 40 HU")
-    with pytest.raises(core.errors.FaceTissueError, match="'HU' or 'AUTO', not 'hu'"):
-        lv.choose_levels(vol(None), 300.0, -300.0, 'hu')
-
-
-def _two_peaks(air=100, tissue=700, top=1500, padding=None, shape=(10, 10, 10)):
-    """60% of the voxels at ``air``, 30% at ``tissue``, 10% spread up to ``top``."""
-    n = int(np.prod(shape))
-    v = np.full(n, float(air))
-    v[:int(0.3 * n)] = tissue
-    v[int(0.3 * n):int(0.4 * n)] = np.linspace(air, top, int(0.1 * n))
-    if padding is not None:
-        v[-int(0.2 * n):] = padding
-    return core.volume.Volume(v.reshape(shape).astype(np.int16), np.eye(4) * 0.001, "p.nrrd",
-                              calibrated=False, calibration="a test")
-
-
-def test_histogram_peaks_of_a_two_valued_scan():
-    lv = core.levels
-    h = lv.histogram(_two_peaks())
-    w = (h.hi - h.lo) / 512
-    # 512 bins from the 0.05th to the 99.95th percentile (the top voxel out)
-    assert len(h.counts) == 512 and h.counts.sum() == 999
-    # the top two voxels 1485 and 1500 (the spread's last steps): 99.95% half way between
-    assert h.lo == pytest.approx(100.0) and h.hi == pytest.approx(1492.5, abs=0.01)
-    # the peaks' bins: the first (air), and two below the one holding 700 (the 5-bin
-    # smoothing spreads the spike over 5 equal bins: the first of them wins)
-    assert abs(h.air - (100 + w / 2)) < 0.1 * w
-    assert abs(h.tissue - (700 - 2 * w)) < w
-    assert h.air < h.split < h.tissue
-    levels = lv.choose_levels(_two_peaks(), 300.0, -300.0, 'AUTO')
-    # -1000 HU at 100 and 40 at 700: 300 HU at 100 + 1300 * 600 / 1040 = 850
-    assert levels.auto and not levels.calibrated
-    assert levels.bone == pytest.approx(850.0, abs=3 * w) and levels.skin == pytest.approx(
-        100 + 700 * 600 / 1040, abs=3 * w)
-    # tagged padding (stored -2000) is left out: the same peaks
-    padded = _two_peaks(padding=-2000)
-    padded.padding_value = -2000.0
-    p = lv.histogram(padded)
-    assert p.lo >= 100 - 1e-9 and 798 <= p.counts.sum() <= 800
-    assert p.air == pytest.approx(h.air, abs=w) and p.tissue == pytest.approx(h.tissue, abs=w)
-    # a body of under 1% of the scan has no peak above the split; 1% has
-    for body, want in ((9, None), (10, 1000.0)):
-        # air: 0 and 1, and a little 2 to 20 (no padding's lone value, an Otsu split
-        # above it); the body at 1000
-        values = (np.arange(1000) % 2).astype(np.int16)
-        values[body:body + 10] = np.arange(1, 11) * 2
-        values[:body] = 1000
-        h = lv.histogram(core.volume.Volume(values.reshape(10, 10, 10), np.eye(4), "body"))
-        assert (h if h is None else h.tissue) == pytest.approx(want, abs=4), body
-
-
-def test_untagged_padding_by_hand():
-    up = core.levels.untagged_padding
-    rest = np.linspace(0.0, 100.0, 98)
-    # 2 of 100 at -10: 2% of the scan, 10 below the rest (a tenth of its span 100)
-    assert up(np.r_[-10.0, -10.0, rest]) == -10.0
-    assert np.isnan(up(np.r_[-9.9, -9.9, rest]))  # the gap too small
-    assert np.isnan(up(np.r_[-10.0, rest, 50.0]))  # 1% only
-    assert np.isnan(up(np.full(50, -10.0)))  # nothing above it
-    assert up(np.r_[np.full(30, -500.0), rest]) == -500.0

@@ -18,6 +18,162 @@ def slab_ms(n=15, spacing=0.004, thickness=0.01):
     return core.mass_spring.build(core.export.TissueModel(outer, inner, t))
 
 
+# -- small exact cases (hand-computed truth) ---------------------------------------------------
+
+def test_node_areas_and_a_muscles_defaults_by_hand():
+    mus = core.muscles
+    ms = slab_ms(n=5)  # 4 mm squares: 16 mm^2 around an inner node (a third of 6 triangles)
+    areas = mus.node_areas(ms)
+    fascia = areas[ms.n:2 * ms.n].reshape(5, 5)
+    assert not areas[:ms.n].any() and not areas[2 * ms.n:].any()
+    np.testing.assert_allclose(fascia[1:-1, 1:-1], 16e-6, rtol=1e-12)
+    assert fascia.sum() == pytest.approx(16e-6 * 16, rel=1e-12)  # the slab's 16 mm x 16 mm
+    m = mus.Muscle("m", mus.LINEAR, [0, 0, 0], [0.03, 0.04, 0.0])
+    assert m.length == pytest.approx(0.05) and m.radii == pytest.approx((0.05, 0.075))
+    assert mus.Muscle("m", mus.LINEAR, [0, 0, 0], [0.05, 0, 0], fall_off_start=0.02,
+                      fall_off_end=0.03).radii == (0.02, 0.03)
+    assert mus.Muscle("m", mus.LINEAR, [0, 0, 0], [0.05, 0, 0], fall_off_start=0.02).radii \
+        == pytest.approx((0.02, 0.03))
+    s = mus.Muscle("s", mus.SPHINCTER, [0, 0, 0], [0.02, 0, 0], normal=[0.0, 0.5, 1.0])
+    assert s.semi_axes == pytest.approx((0.02, 0.012))
+    assert mus.Muscle("s", mus.SPHINCTER, [0, 0, 0], [0.02, 0, 0], minor=0.005).semi_axes \
+        == pytest.approx((0.02, 0.005))
+    ex, ey, nrm = s.frame()
+    np.testing.assert_allclose(ex, [1, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(nrm, np.array([0, 0.5, 1.0]) / np.hypot(0.5, 1.0), atol=1e-15)
+    np.testing.assert_allclose(ey, np.cross(nrm, ex), atol=1e-15)
+    np.testing.assert_allclose(mus.Muscle("s", mus.SPHINCTER, [0, 0, 0], [0, 0, 0.02]).frame()[2],
+                               [0, -1, 0], atol=1e-15)  # facing -y without a normal
+    with pytest.raises(core.errors.FaceTissueError, match="unknown kind 'RING'"):
+        mus.Muscle("r", "RING", [0, 0, 0], [1, 0, 0])
+
+
+def test_waters_weights_by_hand():
+    """Waters 1987: cos(mu / Omega pi / 2) across, cos((1 - D / Rs) pi / 2) before the
+    insertion and cos((D - Rs) / (Rf - Rs) pi / 2) past it, over the node's area."""
+    mus = core.muscles
+    ms = slab_ms()
+    n = 15
+    head, tail = 7 * n + 1, 7 * n + 6
+    m = mus.linear_muscle(ms, "m", head, tail, zone_angle=np.radians(35), fall_off_end=0.03)
+    z = mus.zone(ms, m)
+    p = ms.positions[ms.n:2 * ms.n] - m.head
+    dist = np.linalg.norm(p, axis=1)
+    axis = (m.tail - m.head) / m.length
+    mu = np.arccos(np.clip(p @ axis / np.maximum(dist, 1e-12), -1, 1))
+    rs, rf = m.length, 0.03
+    w = np.where(mu < np.radians(35), np.cos(mu / np.radians(35) * np.pi / 2), 0.0) * np.where(
+        dist <= rs, np.cos((1 - dist / rs) * np.pi / 2),
+        np.cos(np.clip((dist - rs) / (rf - rs), 0, 1) * np.pi / 2))
+    w *= mus.node_areas(ms)[ms.n:2 * ms.n]
+    keep = np.flatnonzero(w > 1e-9 * w.max())
+    np.testing.assert_array_equal(np.sort(z.nodes), keep + ms.n)
+    got = np.zeros(ms.n)
+    got[z.nodes - ms.n] = z.weights
+    np.testing.assert_allclose(got[keep], w[keep] / w[keep].sum(), rtol=1e-10)
+    # a sphincter: 1 - rho over the ellipse, times the area
+    s = mus.sphincter_muscle(ms, "s", 7 * n + 7, 7 * n + 11, minor=0.006)
+    zs = mus.zone(ms, s)
+    ex, ey, _n = s.frame()
+    d = ms.positions[ms.n:2 * ms.n] - s.head
+    rho = np.sqrt((d @ ex / 0.016) ** 2 + (d @ ey / 0.006) ** 2)
+    ws = np.clip(1 - rho, 0, None) * mus.node_areas(ms)[ms.n:2 * ms.n]
+    got = np.zeros(ms.n)
+    got[zs.nodes - ms.n] = zs.weights
+    np.testing.assert_allclose(got, ws / ws.sum(), rtol=1e-10, atol=1e-15)
+    for bad in (0.0, np.pi):
+        with pytest.raises(core.errors.FaceTissueError, match="zone angle"):
+            mus.zone(ms, mus.Muscle("b", mus.LINEAR, m.head, m.tail, zone_angle=bad))
+    with pytest.raises(core.errors.FaceTissueError, match="fall-off must end past"):
+        mus.zone(ms, mus.Muscle("b", mus.LINEAR, m.head, m.tail, fall_off_start=0.02,
+                                fall_off_end=0.02))
+    with pytest.raises(core.errors.FaceTissueError, match="same point"):
+        mus.zone(ms, mus.Muscle("b", mus.LINEAR, m.head, m.head))
+
+
+def test_muscle_pull_by_hand():
+    """A linear muscle pulls its zone toward its head with its force in all (where the
+    nodes are far from the head against its core), along the skull; a sphincter pulls
+    toward its centre in its plane, stiffer the smaller it is."""
+    mus = core.muscles
+    ms = slab_ms()
+    n = 15
+    lin = mus.linear_muscle(ms, "lin", 7 * n + 1, 7 * n + 8, force=0.7)
+    sph = mus.sphincter_muscle(ms, "sph", 7 * n + 7, 7 * n + 11, force=0.4)
+    forces = mus.MuscleForces.of(ms, [lin, sph])
+    x = ms.positions
+    e, g, _h = forces.energy_gradient(x, np.array([0.5, 1.0]))
+    own = forces.owner == 0
+    d = x[forces.nodes[own]] - lin.head
+    d[:, 2] = 0.0  # along the skull (the slab's pillars are vertical)
+    rho = np.sqrt(np.sum(d * d, axis=1) + (0.2 * lin.length) ** 2)
+    w = forces.weights[own]
+    np.testing.assert_allclose(g[own], (0.5 * 0.7 * w / rho)[:, None] * d, rtol=1e-10,
+                               atol=1e-15)
+    e_lin = np.sum(0.5 * 0.7 * w * (rho - 0.2 * lin.length))
+    ds = x[forces.nodes[~own]] - sph.head
+    ex, ey, _n = sph.frame()
+    dp = np.outer(ds @ ex, ex) + np.outer(ds @ ey, ey)
+    k = 0.4 * forces.weights[~own] / np.sqrt(np.prod(sph.semi_axes))
+    np.testing.assert_allclose(g[~own], k[:, None] * dp, rtol=1e-10, atol=1e-15)
+    e_sph = 0.5 * np.sum(k * np.sum(dp * dp, axis=1))
+    assert e == pytest.approx(e_lin + e_sph, rel=1e-10)
+    assert 0.5 * 0.7 * 0.8 < np.sum(np.linalg.norm(g[own], axis=1)) < 0.5 * 0.7
+    with pytest.raises(core.errors.FaceTissueError, match="share a name"):
+        mus.MuscleForces.of(ms, [lin, lin])
+    empty = mus.MuscleForces.of(ms, [])
+    assert empty.energy_gradient(x, np.zeros(0))[0] == 0.0
+
+
+def test_activations_presets_and_checks_by_hand():
+    mus, err = core.muscles, core.errors.FaceTissueError
+    ms = slab_ms(n=7)
+    a = mus.linear_muscle(ms, "a", 3 * 7 + 1, 3 * 7 + 4, activation=0.25)
+    b = mus.linear_muscle(ms, "b", 2 * 7 + 1, 2 * 7 + 4)
+    np.testing.assert_array_equal(mus.activation_vector([a, b], None), [0.25, 0.0])
+    np.testing.assert_array_equal(mus.activation_vector([a, b], {"b": 1.0}), [0.0, 1.0])
+    np.testing.assert_array_equal(mus.activation_vector([a, b], [0.0, 1.0]), [0.0, 1.0])
+    with pytest.raises(err, match="no muscle named 'c'"):
+        mus.activation_vector([a, b], {"c": 0.5})
+    with pytest.raises(err, match="1 activations for 2 muscles"):
+        mus.activation_vector([a, b], [0.5])
+    for bad in (-0.01, 1.01, np.nan):
+        with pytest.raises(err, match="muscle 'b': activation .* outside 0-1"):
+            mus.activation_vector([a, b], [0.5, bad])
+    assert mus.preset("frown", 0.25) == {"depressor_anguli_oris.L": 0.25,
+                                         "depressor_anguli_oris.R": 0.25}
+    assert mus.preset("lipPucker", 0.0) == {"orbicularis_oris": 0.0}
+    assert mus.preset("lipPucker", 1.0) == {"orbicularis_oris": 1.0}
+    for bad in (-0.1, 1.1):
+        with pytest.raises(err, match="strength .* outside 0-1"):
+            mus.preset("smile", bad)
+    # the checks: activation, force, finite ends, the head on the skull, the tail in the
+    # tissue (7 x 7 slab of 4 mm, 10 mm thick)
+    head, tail = a.head, a.tail
+    mus.check(ms, mus.Muscle("ok", mus.LINEAR, head, tail, activation=1.0, force=0.0))
+    for kw, msg in (({"activation": 1.5}, "activation 1.5 is outside"),
+                    ({"activation": -0.5}, "activation -0.5 is outside"),
+                    ({"force": -1.0}, "force must not be negative")):
+        with pytest.raises(err, match=msg):
+            mus.check(ms, mus.Muscle("m", mus.LINEAR, head, tail, **kw))
+    with pytest.raises(err, match="not finite"):
+        mus.check(ms, mus.Muscle("m", mus.LINEAR, head, tail + [np.nan, 0, 0]))
+    mus.check(ms, mus.Muscle("m", mus.LINEAR, head + [0, 0, 1.9e-3], tail))
+    with pytest.raises(err, match="head is 2.1 mm off the skull"):
+        mus.check(ms, mus.Muscle("m", mus.LINEAR, head + [0, 0, 2.1e-3], tail))
+    mus.check(ms, mus.Muscle("m", mus.LINEAR, head, tail + [0, 0, 4.9e-3]))
+    with pytest.raises(err, match="tail is 5.1 mm from the tissue's fascia"):
+        mus.check(ms, mus.Muscle("m", mus.LINEAR, head, tail + [0, 0, 5.1e-3]))
+    with pytest.raises(err, match="centre is 30.0 mm from the tissue"):
+        mus.check(ms, mus.Muscle("s", mus.SPHINCTER, tail + [0, 0, 0.03], tail + [0, 0, 0.02]))
+    with pytest.raises(err, match="head and tail are on one pillar"):
+        mus.linear_muscle(ms, "p", 8, 8 + ms.n)
+    with pytest.raises(err, match="head vertex 98 is not a vertex"):
+        mus.linear_muscle(ms, "p", 2 * ms.n, 8)
+    with pytest.raises(err, match="head vertex -1 is not a vertex"):
+        mus.linear_muscle(ms, "p", -1, 8)
+
+
 def test_waters_zone():
     mus = core.muscles
     ms = slab_ms()

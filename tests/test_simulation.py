@@ -55,6 +55,205 @@ def total_energy(sim, x, v, a, guarded=True):
 
 # -- one model ---------------------------------------------------------------------------------
 
+# -- the energy by hand and its derivatives by differences -------------------------------------
+
+def _pressed(ms, seed=5):
+    """Positions with every term of the energy at work on a 5 x 5 slab: a middle node
+    pushed 4 mm down (behind an exo-surface at 1.5 mm), a skin node pushed 3.2 mm down
+    (its wedges' corners under half their rest: the folding guard), one skin node 1 mm
+    aside (its springs past the biphasic strain), a little noise everywhere."""
+    rng = np.random.default_rng(seed)
+    x = ms.positions + rng.normal(size=ms.positions.shape) * 1e-4 * ~ms.fixed[:, None]
+    n = ms.n
+    x[n + 12, 2] -= 4e-3
+    x[6, 2] -= 3.2e-3
+    x[18, 0] += 1e-3
+    return x
+
+
+def _lips(sim):
+    """Lip contact (as MediaPipe's lips have it) between skin rows x = -8 and 0 mm, 8 mm
+    apart across -x, allowed no nearer than 9 mm: pressed about 1 mm."""
+    sim.lip_pairs = np.array([[1, 11], [2, 12], [3, 13]])
+    sim.lip_rest_normal = sim.lip_normal = np.tile([-1.0, 0.0, 0.0], (3, 1))
+    sim.lip_gap = np.full(3, 9e-3)
+    sim.lip_k = np.array([3000.0, 4000.0, 5000.0])  # N/m
+
+
+def test_the_energy_by_hand():
+    """Springs (biphasic past 15% strain) and volumes from the model's own rest lengths,
+    stiffnesses and rest volumes; a load, and the implicit Euler terms."""
+    msm = core.mass_spring
+    ms = build(slab(5, bump=0.0005))
+    sim = core.simulation.Simulation(ms)
+    x = _pressed(ms)
+    d = np.linalg.norm(x[ms.springs[:, 1]] - x[ms.springs[:, 0]], axis=1)
+    e = d - ms.rest_length
+    k, beta, ec = ms.stiffness, ms.stiffness * ms.biphasic_factor, 0.15 * ms.rest_length
+    over = e > ec
+    assert over.sum() >= 1 and (~over).sum() > 10 and ms.biphasic_factor == 4.0
+    springs = np.where(over, 0.5 * k * ec ** 2 + k * ec * (e - ec) + 0.5 * beta * (e - ec) ** 2,
+                       0.5 * k * e ** 2).sum()
+    dv = msm.wedge_volumes(x, ms.wedges) - ms.rest_volume
+    kv = ms.volume_constant / msm.volume_scale(ms.rest_volume)
+    volumes = 0.5 * np.sum(kv * dv ** 2)
+    a = np.zeros(0)
+    assert sim.energy(x, a, guarded=False) == pytest.approx(springs + volumes, rel=1e-12)
+    # the load's work and the step's inertia and damping, by hand
+    rng = np.random.default_rng(9)
+    load = rng.normal(size=x.shape) * 1e-3
+    h, xn, y = 2e-3, x + rng.normal(size=x.shape) * 1e-5, x + rng.normal(size=x.shape) * 1e-5
+    extra = (-np.sum(load * (x - ms.positions))
+             + 0.5 / h ** 2 * np.sum(ms.masses[:, None] * (x - y) ** 2)
+             + 0.5 * ms.damping / h * np.sum((x - xn) ** 2))
+    got = sim.energy(x, a, load, inertia=(h, xn, y), guarded=False) - (springs + volumes)
+    assert got == pytest.approx(extra, rel=1e-9)
+    # a rigid move leaves it all (and the guard) unchanged
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    moved = x @ r.T + [0.01, -0.02, 0.03]
+    assert sim.energy(moved, a) == pytest.approx(sim.energy(x, a), rel=1e-9)
+    # the folding guard on each corner Jacobian (tissue's definition) under half its rest,
+    # and the exo-surface (a plane 1.5 mm above the bone) pushing out a node behind it
+    g = sim.guard
+    g_nodes = np.arange(3 * len(g)).reshape(-1, 3)
+
+    def jacobians(p):
+        return core.prisms.corner_jacobians(p[g[:, 3:]].reshape(-1, 3),
+                                            p[g[:, :3]].reshape(-1, 3), g_nodes)
+
+    ratio = jacobians(x) / jacobians(ms.positions)
+    on = ratio < 0.5
+    assert on.sum() >= 2 and (ratio > 0).all()
+    mu = ms.volume_constant * 0.25 * np.median(np.abs(ms.rest_volume))
+    guard = np.sum(-mu * (ratio[on] - 0.5) ** 2 * np.log(ratio[on] / 0.5))
+    assert sim.energy(x, a) == pytest.approx(springs + volumes + guard, rel=1e-12)
+    touching = core.simulation.Simulation(ms, [], plane_nearest(0.0015))
+    free = np.flatnonzero(~ms.fixed)
+    depth = np.maximum(0.0015 - x[free, 2], 0.0)
+    assert (depth > 0).sum() == 1 and depth.max() > 0.5e-3
+    k_node = np.bincount(ms.springs.ravel(), np.repeat(k, 2), len(x))[free]
+    contact = 0.5 * np.sum(10.0 * k_node * depth ** 2)
+    # (the exo-surface's point and normal come from the BVH in single precision)
+    assert touching.energy(x, a) - (springs + volumes + guard) == pytest.approx(contact,
+                                                                                 rel=1e-6)
+    _lips(touching)
+    depth = 9e-3 - (x[[1, 2, 3], 0] - x[[11, 12, 13], 0]) * -1.0
+    assert (depth > 0.5e-3).all()
+    lips = 0.5 * np.sum([3000.0, 4000.0, 5000.0] * depth ** 2)
+    assert touching.energy(x, a) - (springs + volumes + guard) == pytest.approx(
+        contact + lips, rel=1e-6)
+
+
+def test_the_gradient_and_hessian_are_the_energys_derivatives():
+    """Every term at once (springs past the biphasic strain, volumes, a muscle, the
+    folding guard, the exo-surface's contact, a load, the step's inertia): central
+    differences of the energy against the gradient, of the gradient against the
+    Hessian-vector product."""
+    ms = build(slab(5, bump=0.0005))
+    sim = core.simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(0.0015))
+    x = _pressed(ms)
+    _lips(sim)
+    a = np.array([0.7])
+    rng = np.random.default_rng(11)
+    load = rng.normal(size=x.shape) * 1e-3
+    h = 2e-3
+    inertia = (h, x + rng.normal(size=x.shape) * 1e-5, x + rng.normal(size=x.shape) * 1e-5)
+    e, g, contact = sim.energy(x, a, load, gradient=True, inertia=inertia)
+    assert contact is not None and sim._guard(x)[1].shape[0] > 0 and sim._lips(x) is not None
+    assert len(sim.muscles.nodes) and np.isfinite(e)
+    free = ~ms.fixed[:, None]
+    for seed in (1, 2):
+        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-8 * free
+        numeric = (sim.energy(x + dx, a, load, inertia=inertia)
+                   - sim.energy(x - dx, a, load, inertia=inertia)) / 2
+        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
+        g_plus = sim.energy(x + dx, a, load, gradient=True, inertia=inertia)[1]
+        g_minus = sim.energy(x - dx, a, load, gradient=True, inertia=inertia)[1]
+        diag = ms.masses / h ** 2 + ms.damping / h
+        hv = sim._operator(x, a, contact, diag)(dx[sim.free].ravel())
+        want = ((g_plus - g_minus) / 2)[sim.free].ravel()
+        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    # the gradient is zero on the fixed (bone) nodes
+    assert not g[ms.fixed].any()
+    # at rest, with nothing pushed: the assembled Hessian (the preconditioner) is exact
+    e0, g0, c0 = sim.energy(ms.positions, a, gradient=True)
+    v = np.random.default_rng(3).normal(size=sim.dofs)
+    exact = sim._operator(ms.positions, a, c0, None)(v)
+    assembled = sim.hessian(ms.positions, a, c0) @ v
+    np.testing.assert_allclose(assembled, exact, atol=1e-6 * np.abs(exact).max())
+
+
+def test_inverted_prisms_by_hand():
+    import dataclasses
+
+    ms = build(slab(5))
+    sim = core.simulation.Simulation(ms)
+    v = 12  # the middle vertex: in 6 triangles of the grid
+    x = ms.positions.copy()
+    x[v, 2] = -2e-3  # its skin node through the bone
+    bad = core.simulation.inverted_prisms(ms, x)
+    np.testing.assert_array_equal(np.flatnonzero(bad),
+                                  np.flatnonzero((ms.triangles == v).any(axis=1)))
+    assert bad.sum() == 6
+    assert not core.simulation.inverted_prisms(ms, ms.positions).any()
+    # a corner exactly flat (the skin node on the fascia's level) counts as inverted
+    x[v, 2] = ms.positions[ms.n + v, 2]
+    assert core.simulation.inverted_prisms(ms, x).sum() >= 1
+    # corners on a torn bone triangle are not counted
+    assert not core.simulation.inverted_prisms(ms, x, np.ones(sim.guard.shape, bool)).any()
+    with pytest.raises(core.errors.FaceTissueError, match="must be positive, not 0"):
+        core.simulation.Stepper(sim, 0.0)
+    with pytest.raises(core.errors.FaceTissueError, match="prisms are inverted"):
+        core.simulation.Simulation(dataclasses.replace(ms, positions=x))
+
+
+def test_a_bakes_steps_and_a_steppers_state_by_hand(monkeypatch):
+    from types import SimpleNamespace
+
+    simulation = core.simulation
+    ms = build(slab(5, bump=0.0005))
+    sim = simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(-0.0005))
+    # one backward Euler step: the velocity is the move over h, zero on the bone
+    stepper = simulation.Stepper(sim, 0.01)
+    solve = stepper.step({"test": 1.0})
+    st = stepper.state
+    assert st.time == 0.01 and np.abs(st.positions - ms.positions).max() > 1e-6
+    np.testing.assert_allclose(st.velocities, (solve.positions - ms.positions) / 0.01 * ~ms.fixed[
+        :, None], rtol=1e-12, atol=1e-15)
+    assert stepper.kinetic_energy() == pytest.approx(
+        0.5 * np.sum(ms.masses[:, None] * st.velocities ** 2), rel=1e-12)
+    stepper.step({"test": 1.0})
+    assert stepper.state.time == pytest.approx(0.02, abs=1e-15)
+    # a bake: each frame's substeps go linearly from the last frame's activations
+    log, made = [], []
+
+    class Stepper:
+        def __init__(self, sim_, h, state=None):
+            made.append(h)
+            self.state = state
+
+        def step(self, activations):
+            log.append(float(activations[0]))
+            return SimpleNamespace(converged=len(log) != 3, skin=np.zeros((1, 3)))
+
+    monkeypatch.setattr(simulation, "Stepper", Stepper)
+    frames = list(simulation.animate(sim, lambda f: {"test": f / 4}, [0, 2, 4], fps=10,
+                                     substeps=2))
+    assert made == [1 / 20]
+    np.testing.assert_allclose(log, [0.0, 0.0, 0.25, 0.5, 0.75, 1.0])
+    assert [f.fraction for f in frames] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert [f.message for f in frames] == ["frame 0 (1 of 3)", "frame 2 (2 of 3)",
+                                           "frame 4 (3 of 3)"]
+    assert [f.solve.converged for f in frames] == [True, False, True]
+    assert all(f.solve.substeps == 2 and f.frame == k for f, k in zip(frames, [0, 2, 4]))
+    with pytest.raises(core.errors.FaceTissueError, match="positive frame rate"):
+        list(simulation.animate(sim, lambda f: None, [1], fps=0))
+    with pytest.raises(core.errors.FaceTissueError, match="at least one substep"):
+        list(simulation.animate(sim, lambda f: None, [1], substeps=0))
+
+
 def test_export_and_simulation_share_one_builder(tmp_path):
     ex, msm = core.export, core.mass_spring
     assert ex.mass_spring is msm.build and ex.MassSpringParameters is msm.MassSpringParameters
@@ -377,94 +576,3 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
     rest, opened = (np.linalg.norm(x[13] - x[14]) / MM for x in (ms.positions, up))
     print(f"the lips part: gap {rest:.1f} -> {opened:.1f} mm under mouthUpperUp")
     assert rest == pytest.approx(5.8, abs=0.1) and opened == pytest.approx(12.4, abs=1.0)
-
-
-# -- the energy by hand and its derivatives by differences -------------------------------------
-
-def _pressed(ms, seed=5):
-    """Positions with every term of the energy at work on a 5 x 5 slab: a middle node
-    pushed 4 mm down (behind an exo-surface at 1.5 mm), a skin node pushed 3.2 mm down
-    (its wedges' corners under half their rest: the folding guard), one skin node 1 mm
-    aside (its springs past the biphasic strain), a little noise everywhere."""
-    rng = np.random.default_rng(seed)
-    x = ms.positions + rng.normal(size=ms.positions.shape) * 1e-4 * ~ms.fixed[:, None]
-    n = ms.n
-    x[n + 12, 2] -= 4e-3
-    x[6, 2] -= 3.2e-3
-    x[18, 0] += 1e-3
-    return x
-
-
-def test_the_energy_by_hand():
-    """Springs (biphasic past 15% strain) and volumes from the model's own rest lengths,
-    stiffnesses and rest volumes; a load, and the implicit Euler terms."""
-    msm = core.mass_spring
-    ms = build(slab(5, bump=0.0005))
-    sim = core.simulation.Simulation(ms)
-    x = _pressed(ms)
-    d = np.linalg.norm(x[ms.springs[:, 1]] - x[ms.springs[:, 0]], axis=1)
-    e = d - ms.rest_length
-    k, beta, ec = ms.stiffness, ms.stiffness * ms.biphasic_factor, 0.15 * ms.rest_length
-    over = e > ec
-    assert over.sum() >= 1 and (~over).sum() > 10 and ms.biphasic_factor == 4.0
-    springs = np.where(over, 0.5 * k * ec ** 2 + k * ec * (e - ec) + 0.5 * beta * (e - ec) ** 2,
-                       0.5 * k * e ** 2).sum()
-    dv = msm.wedge_volumes(x, ms.wedges) - ms.rest_volume
-    kv = ms.volume_constant / msm.volume_scale(ms.rest_volume)
-    volumes = 0.5 * np.sum(kv * dv ** 2)
-    a = np.zeros(0)
-    assert sim.energy(x, a, guarded=False) == pytest.approx(springs + volumes, rel=1e-12)
-    # the load's work and the step's inertia and damping, by hand
-    rng = np.random.default_rng(9)
-    load = rng.normal(size=x.shape) * 1e-3
-    h, xn, y = 2e-3, x + rng.normal(size=x.shape) * 1e-5, x + rng.normal(size=x.shape) * 1e-5
-    extra = (-np.sum(load * (x - ms.positions))
-             + 0.5 / h ** 2 * np.sum(ms.masses[:, None] * (x - y) ** 2)
-             + 0.5 * ms.damping / h * np.sum((x - xn) ** 2))
-    got = sim.energy(x, a, load, inertia=(h, xn, y), guarded=False) - (springs + volumes)
-    assert got == pytest.approx(extra, rel=1e-9)
-    # a rigid move leaves it all (and the guard) unchanged
-    from scipy.spatial.transform import Rotation
-
-    r = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
-    moved = x @ r.T + [0.01, -0.02, 0.03]
-    assert sim.energy(moved, a) == pytest.approx(sim.energy(x, a), rel=1e-9)
-    assert sim.energy(x, a) > sim.energy(x, a, guarded=False)  # the guard is at work
-
-
-def test_the_gradient_and_hessian_are_the_energys_derivatives():
-    """Every term at once (springs past the biphasic strain, volumes, a muscle, the
-    folding guard, the exo-surface's contact, a load, the step's inertia): central
-    differences of the energy against the gradient, of the gradient against the
-    Hessian-vector product."""
-    ms = build(slab(5, bump=0.0005))
-    sim = core.simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(0.0015))
-    x = _pressed(ms)
-    a = np.array([0.7])
-    rng = np.random.default_rng(11)
-    load = rng.normal(size=x.shape) * 1e-3
-    h = 2e-3
-    inertia = (h, x + rng.normal(size=x.shape) * 1e-5, x + rng.normal(size=x.shape) * 1e-5)
-    e, g, contact = sim.energy(x, a, load, gradient=True, inertia=inertia)
-    assert contact is not None and sim._guard(x)[1].shape[0] > 0
-    assert len(sim.muscles.nodes) and np.isfinite(e)
-    free = ~ms.fixed[:, None]
-    for seed in (1, 2):
-        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-8 * free
-        numeric = (sim.energy(x + dx, a, load, inertia=inertia)
-                   - sim.energy(x - dx, a, load, inertia=inertia)) / 2
-        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
-        g_plus = sim.energy(x + dx, a, load, gradient=True, inertia=inertia)[1]
-        g_minus = sim.energy(x - dx, a, load, gradient=True, inertia=inertia)[1]
-        diag = ms.masses / h ** 2 + ms.damping / h
-        hv = sim._operator(x, a, contact, diag)(dx[sim.free].ravel())
-        want = ((g_plus - g_minus) / 2)[sim.free].ravel()
-        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
-    # the gradient is zero on the fixed (bone) nodes
-    assert not g[ms.fixed].any()
-    # at rest, with nothing pushed: the assembled Hessian (the preconditioner) is exact
-    e0, g0, c0 = sim.energy(ms.positions, a, gradient=True)
-    v = np.random.default_rng(3).normal(size=sim.dofs)
-    exact = sim._operator(ms.positions, a, c0, None)(v)
-    assembled = sim.hessian(ms.positions, a, c0) @ v
-    np.testing.assert_allclose(assembled, exact, atol=1e-6 * np.abs(exact).max())

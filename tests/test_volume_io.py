@@ -33,6 +33,167 @@ def write_series(vol, folder, **kw):
 # -- DICOM ------------------------------------------------------------------------------------
 
 
+# -- small exact cases (hand-computed truth) ---------------------------------------------------
+
+def test_unsigned_values_convert_only_when_they_look_unsigned():
+    io = core.volume_io
+
+    def converted(values):
+        vol = core.volume.Volume(np.asarray(values, np.int16).reshape(4, 5, 5), np.eye(4), "u")
+        before = vol.hu.copy()
+        io._unsigned_to_hu(vol)
+        if any("HU = value - 1024" in n for n in vol.notes):
+            np.testing.assert_array_equal(vol.hu, before.astype(np.int32) - 1024)
+            return True
+        np.testing.assert_array_equal(vol.hu, before)
+        return False
+
+    air = np.zeros(100)
+    air[10:] = np.linspace(300, 1001, 90)  # 10% at 0: the 5th percentile 0
+    assert converted(air)
+    assert not converted(np.minimum(air, 1000))  # the brightest 1000: not past it
+    assert converted(np.maximum(air, 1)) and converted(np.where(air == 0, 199, air))
+    assert not converted(np.where(air == 0, 200, air))  # air at 200: not near 0
+    signed = air.copy()
+    signed[50] = -1
+    assert not converted(signed)  # a negative value: signed already
+
+
+def test_nrrd_spaces_and_spacings(tmp_path):
+    import nrrd
+
+    data = np.arange(2 * 3 * 4, dtype=np.int16).reshape(2, 3, 4) - 1000  # x, y, z
+    origin = np.array([10.0, -20.0, 30.0])
+    dirs = np.diag([0.5, 0.25, 2.0])
+    ijk = np.array([1, 2, 3])
+    for space, flip in (("left-anterior-superior", [1, -1, 1]), ("las", [1, -1, 1]),
+                        ("ras", [-1, -1, 1]), ("lps", [1, 1, 1]), ("scanner-xyz", [1, 1, 1]),
+                        ("3d-right-handed", [1, 1, 1])):
+        path = tmp_path / f"{space}.nrrd"
+        nrrd.write(str(path), data, {"space": space, "space directions": dirs,
+                                     "space origin": origin})
+        vol = load(path)
+        want = (origin + ijk @ dirs) * flip / 1000
+        np.testing.assert_allclose(vol.to_world(ijk[::-1][None].astype(float))[0], want,
+                                   atol=1e-12, err_msg=space)
+        assert not any("not anatomical" in n for n in vol.notes), space
+    # no space: LPS assumed, said; spacings without directions; no voxel size at all: 1 mm
+    path = tmp_path / "plain.nrrd"
+    nrrd.write(str(path), data, {"spacings": [0.5, 0.25, 2.0]})
+    vol = load(path)
+    np.testing.assert_allclose(vol.spacing_mm, [2.0, 0.25, 0.5])
+    assert any("space (none) is not anatomical" in n for n in vol.notes)
+    assert not any("assuming 1 mm" in n for n in vol.notes)
+    nrrd.write(str(path), data, {})
+    vol = load(path)
+    np.testing.assert_allclose(vol.spacing_mm, [1.0, 1.0, 1.0])
+    assert any("assuming 1 mm" in n for n in vol.notes)
+    nrrd.write(str(path), np.zeros((3, 4), np.int16), {})
+    with pytest.raises(core.errors.FaceTissueError, match=r"expected a 3D NRRD volume.*\[3, 4\]"):
+        load(path)
+
+
+def test_tiff_voxel_sizes_in_microns_and_centimetres(tmp_path):
+    import tifffile
+
+    data = np.full((3, 4, 5), -500, np.int16)
+    p = tmp_path / "um.tif"
+    # a pixel per 100 microns: 0.1 mm; slices 0.25 (the unit's) apart
+    tifffile.imwrite(str(p), data, imagej=True, resolution=(0.01, 0.01),
+                     metadata={"spacing": 0.25, "unit": "um", "axes": "ZYX"})
+    vol = load(p)
+    np.testing.assert_allclose(vol.spacing_mm, [0.25, 0.1, 0.1], rtol=1e-6)
+    assert not any("assuming 1 mm" in n for n in vol.notes)
+    p = tmp_path / "cm.tif"
+    tifffile.imwrite(str(p), data, resolution=(40.0, 40.0), resolutionunit="CENTIMETER")
+    vol = load(p)  # 40 pixels per cm: 0.25 mm; no slice spacing: 1 mm, said
+    np.testing.assert_allclose(vol.spacing_mm, [1.0, 0.25, 0.25], rtol=1e-6)
+    assert any("assuming 1 mm" in n for n in vol.notes)
+    p = tmp_path / "inch.tif"
+    tifffile.imwrite(str(p), data, resolution=(40.0, 40.0), resolutionunit="INCH")
+    np.testing.assert_allclose(load(p).spacing_mm, [1.0, 1.0, 1.0])  # inches are not read
+
+
+def test_nifti_without_a_scale_or_a_frame(tmp_path):
+    import nibabel as nib
+
+    raw = np.zeros((4, 3, 2), np.uint16)
+    raw[0] = 2000  # raw unsigned CT numbers, air at 0
+    img = nib.Nifti1Image(raw, None)  # no frame: voxel sizes only
+    img.header.set_zooms((2.0, 1.0, 0.5))
+    img.header["scl_slope"], img.header["scl_inter"] = 0.0, np.nan  # no scale: 1 and 0
+    nib.save(img, str(tmp_path / "a.nii"))
+    vol = load(tmp_path / "a.nii")
+    np.testing.assert_array_equal(vol.hu, raw.transpose(2, 1, 0).astype(np.int32) - 1024)
+    assert any("no sform or qform" in n for n in vol.notes)
+    np.testing.assert_allclose(vol.spacing_mm, [0.5, 1.0, 2.0])
+    # a single-volume 4D file is a 3D one; two volumes are not
+    nib.save(nib.Nifti1Image(raw[..., None].astype(np.int16) - 1000, np.eye(4)),
+             str(tmp_path / "b.nii"))
+    vol = load(tmp_path / "b.nii")
+    assert vol.shape == (2, 3, 4) and vol.hu.max() == 1000
+    nib.save(nib.Nifti1Image(np.zeros((4, 3, 2, 2), np.int16), np.eye(4)), str(tmp_path / "c.nii"))
+    with pytest.raises(core.errors.FaceTissueError, match=r"expected a 3D volume.*\(4, 3, 2, 2\)"):
+        load(tmp_path / "c.nii")
+
+
+def test_volume_kinds_and_bad_paths(tmp_path):
+    io, err = core.volume_io, core.errors.FaceTissueError
+    for name, kind in (("a.NRRD", "nrrd"), ("a.nhdr", "nrrd"), ("a.nii", "nifti"),
+                       ("a.nii.gz", "nifti"), ("a.TIF", "tiff"), ("a.tiff", "tiff"),
+                       ("IM0001", "dicom"), ("a.dcm", "dicom")):
+        assert io.volume_kind(str(tmp_path / name)) == kind, name
+    assert io.volume_kind(str(tmp_path)) == "dicom"
+    with pytest.raises(err, match="no CT path given"):
+        load("")
+    with pytest.raises(err, match="no such file or folder"):
+        load(tmp_path / "missing.nrrd")
+    import nrrd
+
+    nrrd.write(str(tmp_path / "thin.nrrd"), np.zeros((5, 4, 1), np.int16), {})
+    with pytest.raises(err, match=r"at least 2 samples on each axis, found \(1, 4, 5\)"):
+        load(tmp_path / "thin.nrrd")
+    nrrd.write(str(tmp_path / "two.nrrd"), np.zeros((2, 2, 2), np.int16), {})
+    assert load(tmp_path / "two.nrrd").shape == (2, 2, 2)
+    nrrd.write(str(tmp_path / "flat.nrrd"), np.zeros((2, 2, 2), np.int16),
+               {"space directions": np.diag([1.0, 1.0, 0.0])})
+    with pytest.raises(err, match="degenerate"):
+        load(tmp_path / "flat.nrrd")
+
+
+def test_nifti_slope_and_rgba_tiff_and_whole_numbers_on_a_coarse_grid(tmp_path):
+    import nibabel as nib
+    import tifffile
+
+    raw = np.arange(4 * 4 * 4, dtype=np.int16).reshape(4, 4, 4) * 10
+    img = nib.Nifti1Image(raw, np.eye(4))
+    img.header.set_slope_inter(2.0, -1000.0)
+    nib.save(img, str(tmp_path / "s.nii"))
+    vol = load(tmp_path / "s.nii")
+    np.testing.assert_array_equal(vol.hu, 2 * raw.T.astype(np.int32) - 1000)
+    # read coarser, an integer scale keeps whole numbers (int16); a fraction does not
+    coarse = load(tmp_path / "s.nii", voxel_size_mm=2.0)
+    assert coarse.hu.dtype == np.int16 and coarse.shape == (2, 2, 2)
+    np.testing.assert_allclose(coarse.hu, np.rint(_block_means(2 * raw.T - 1000.0, 2)),
+                               atol=0.51)
+    img.header.set_slope_inter(0.5, 0.25)
+    nib.save(img, str(tmp_path / "f.nii"))
+    coarse = load(tmp_path / "f.nii", voxel_size_mm=2.0)
+    assert coarse.hu.dtype == np.float32
+    np.testing.assert_allclose(coarse.hu, _block_means(0.5 * raw.T + 0.25, 2), rtol=1e-6)
+    # an int16 TIFF read coarser stays int16
+    data = np.arange(4 * 4 * 4, dtype=np.int16).reshape(4, 4, 4) - 100
+    tifffile.imwrite(str(tmp_path / "g.tif"), data, imagej=True, resolution=(1.0, 1.0),
+                     metadata={"spacing": 1.0, "unit": "mm", "axes": "ZYX"})
+    assert load(tmp_path / "g.tif", voxel_size_mm=2.0).hu.dtype == np.int16
+    # RGBA pages: the luminance of the colour, the alpha left out
+    rgba = np.random.default_rng(8).integers(0, 256, (3, 4, 5, 4)).astype(np.uint8)
+    tifffile.imwrite(str(tmp_path / "a.tif"), rgba, photometric="rgb", extrasamples=[2])
+    vol = load(tmp_path / "a.tif")
+    lum = np.rint(rgba[..., :3].astype(np.float32) @ np.float32([0.299, 0.587, 0.114]))
+    np.testing.assert_array_equal(vol.hu, lum.astype(np.int16))
+
+
 def test_too_big_for_memory_refused_before_reading(tmp_path):
     write_series(small_volume(), tmp_path / "d")
     # a DICOM series is read coarser when that fits (test_dicom_series.py); not even that here
@@ -176,131 +337,3 @@ def test_corrupt_files_are_named(tmp_path):
         with pytest.raises(core.errors.FaceTissueError) as e:
             load(p)
         assert name in str(e.value)
-
-
-# -- small exact cases (hand-computed truth) ---------------------------------------------------
-
-def test_unsigned_values_convert_only_when_they_look_unsigned():
-    io = core.volume_io
-
-    def converted(values):
-        vol = core.volume.Volume(np.asarray(values, np.int16).reshape(4, 5, 5), np.eye(4), "u")
-        before = vol.hu.copy()
-        io._unsigned_to_hu(vol)
-        if any("HU = value - 1024" in n for n in vol.notes):
-            np.testing.assert_array_equal(vol.hu, before.astype(np.int32) - 1024)
-            return True
-        np.testing.assert_array_equal(vol.hu, before)
-        return False
-
-    air = np.zeros(100)
-    air[10:] = np.linspace(300, 1001, 90)  # 10% at 0: the 5th percentile 0
-    assert converted(air)
-    assert not converted(np.minimum(air, 1000))  # the brightest 1000: not past it
-    assert converted(np.maximum(air, 1)) and converted(np.where(air == 0, 199, air))
-    assert not converted(np.where(air == 0, 200, air))  # air at 200: not near 0
-    signed = air.copy()
-    signed[50] = -1
-    assert not converted(signed)  # a negative value: signed already
-
-
-def test_nrrd_spaces_and_spacings(tmp_path):
-    import nrrd
-
-    data = np.arange(2 * 3 * 4, dtype=np.int16).reshape(2, 3, 4) - 1000  # x, y, z
-    origin = np.array([10.0, -20.0, 30.0])
-    dirs = np.diag([0.5, 0.25, 2.0])
-    ijk = np.array([1, 2, 3])
-    for space, flip in (("left-anterior-superior", [1, -1, 1]), ("las", [1, -1, 1]),
-                        ("ras", [-1, -1, 1]), ("lps", [1, 1, 1]), ("scanner-xyz", [1, 1, 1]),
-                        ("3d-right-handed", [1, 1, 1])):
-        path = tmp_path / f"{space}.nrrd"
-        nrrd.write(str(path), data, {"space": space, "space directions": dirs,
-                                     "space origin": origin})
-        vol = load(path)
-        want = (origin + ijk @ dirs) * flip / 1000
-        np.testing.assert_allclose(vol.to_world(ijk[::-1][None].astype(float))[0], want,
-                                   atol=1e-12, err_msg=space)
-        assert not any("not anatomical" in n for n in vol.notes), space
-    # no space: LPS assumed, said; spacings without directions; no voxel size at all: 1 mm
-    path = tmp_path / "plain.nrrd"
-    nrrd.write(str(path), data, {"spacings": [0.5, 0.25, 2.0]})
-    vol = load(path)
-    np.testing.assert_allclose(vol.spacing_mm, [2.0, 0.25, 0.5])
-    assert any("space (none) is not anatomical" in n for n in vol.notes)
-    assert not any("assuming 1 mm" in n for n in vol.notes)
-    nrrd.write(str(path), data, {})
-    vol = load(path)
-    np.testing.assert_allclose(vol.spacing_mm, [1.0, 1.0, 1.0])
-    assert any("assuming 1 mm" in n for n in vol.notes)
-    nrrd.write(str(path), np.zeros((3, 4), np.int16), {})
-    with pytest.raises(core.errors.FaceTissueError, match=r"expected a 3D NRRD volume.*\[3, 4\]"):
-        load(path)
-
-
-def test_tiff_voxel_sizes_in_microns_and_centimetres(tmp_path):
-    import tifffile
-
-    data = np.full((3, 4, 5), -500, np.int16)
-    p = tmp_path / "um.tif"
-    # a pixel per 100 microns: 0.1 mm; slices 0.25 (the unit's) apart
-    tifffile.imwrite(str(p), data, imagej=True, resolution=(0.01, 0.01),
-                     metadata={"spacing": 0.25, "unit": "um", "axes": "ZYX"})
-    vol = load(p)
-    np.testing.assert_allclose(vol.spacing_mm, [0.25, 0.1, 0.1], rtol=1e-6)
-    assert not any("assuming 1 mm" in n for n in vol.notes)
-    p = tmp_path / "cm.tif"
-    tifffile.imwrite(str(p), data, resolution=(40.0, 40.0), resolutionunit="CENTIMETER")
-    vol = load(p)  # 40 pixels per cm: 0.25 mm; no slice spacing: 1 mm, said
-    np.testing.assert_allclose(vol.spacing_mm, [1.0, 0.25, 0.25], rtol=1e-6)
-    assert any("assuming 1 mm" in n for n in vol.notes)
-    p = tmp_path / "inch.tif"
-    tifffile.imwrite(str(p), data, resolution=(40.0, 40.0), resolutionunit="INCH")
-    np.testing.assert_allclose(load(p).spacing_mm, [1.0, 1.0, 1.0])  # inches are not read
-
-
-def test_nifti_without_a_scale_or_a_frame(tmp_path):
-    import nibabel as nib
-
-    raw = np.zeros((4, 3, 2), np.uint16)
-    raw[0] = 2000  # raw unsigned CT numbers, air at 0
-    img = nib.Nifti1Image(raw, None)  # no frame: voxel sizes only
-    img.header.set_zooms((2.0, 1.0, 0.5))
-    img.header["scl_slope"], img.header["scl_inter"] = 0.0, np.nan  # no scale: 1 and 0
-    nib.save(img, str(tmp_path / "a.nii"))
-    vol = load(tmp_path / "a.nii")
-    np.testing.assert_array_equal(vol.hu, raw.transpose(2, 1, 0).astype(np.int32) - 1024)
-    assert any("no sform or qform" in n for n in vol.notes)
-    np.testing.assert_allclose(vol.spacing_mm, [0.5, 1.0, 2.0])
-    # a single-volume 4D file is a 3D one; two volumes are not
-    nib.save(nib.Nifti1Image(raw[..., None].astype(np.int16) - 1000, np.eye(4)),
-             str(tmp_path / "b.nii"))
-    vol = load(tmp_path / "b.nii")
-    assert vol.shape == (2, 3, 4) and vol.hu.max() == 1000
-    nib.save(nib.Nifti1Image(np.zeros((4, 3, 2, 2), np.int16), np.eye(4)), str(tmp_path / "c.nii"))
-    with pytest.raises(core.errors.FaceTissueError, match=r"expected a 3D volume.*\(4, 3, 2, 2\)"):
-        load(tmp_path / "c.nii")
-
-
-def test_volume_kinds_and_bad_paths(tmp_path):
-    io, err = core.volume_io, core.errors.FaceTissueError
-    for name, kind in (("a.NRRD", "nrrd"), ("a.nhdr", "nrrd"), ("a.nii", "nifti"),
-                       ("a.nii.gz", "nifti"), ("a.TIF", "tiff"), ("a.tiff", "tiff"),
-                       ("IM0001", "dicom"), ("a.dcm", "dicom")):
-        assert io.volume_kind(str(tmp_path / name)) == kind, name
-    assert io.volume_kind(str(tmp_path)) == "dicom"
-    with pytest.raises(err, match="no CT path given"):
-        load("")
-    with pytest.raises(err, match="no such file or folder"):
-        load(tmp_path / "missing.nrrd")
-    import nrrd
-
-    nrrd.write(str(tmp_path / "thin.nrrd"), np.zeros((5, 4, 1), np.int16), {})
-    with pytest.raises(err, match=r"at least 2 samples on each axis, found \(1, 4, 5\)"):
-        load(tmp_path / "thin.nrrd")
-    nrrd.write(str(tmp_path / "two.nrrd"), np.zeros((2, 2, 2), np.int16), {})
-    assert load(tmp_path / "two.nrrd").shape == (2, 2, 2)
-    nrrd.write(str(tmp_path / "flat.nrrd"), np.zeros((2, 2, 2), np.int16),
-               {"space directions": np.diag([1.0, 1.0, 0.0])})
-    with pytest.raises(err, match="degenerate"):
-        load(tmp_path / "flat.nrrd")
