@@ -110,9 +110,10 @@ def mutate(tree, site) -> tuple[ast.AST, int, str]:
 def run_mutant(source_rel: str, code: str, tests: list[str], timeout: float) -> str:
     with tempfile.TemporaryDirectory(prefix="facetissue-mutant-") as tmp:
         dst = pathlib.Path(tmp) / "tree"
-        # demo/ stays: tests/tissue_cases.py imports demo/mediapipe_case.py
+        # demo/ and docs/ stay: tests/tissue_cases.py imports demo/mediapipe_case.py, and
+        # tests read docs/ (test_simulation the .json's schema)
         shutil.copytree(ROOT, dst, symlinks=True, ignore=shutil.ignore_patterns(
-            ".git", "dist", "wheels", "__pycache__", "docs", ".pytest_cache"))
+            ".git", "dist", "wheels", "__pycache__", ".pytest_cache"))
         (dst / source_rel).write_text(code)
         env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
         try:
