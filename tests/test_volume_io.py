@@ -30,9 +30,6 @@ def write_series(vol, folder, **kw):
     return core.progress.run(core.phantom.write_dicom_series(vol, str(folder), **kw))
 
 
-# -- DICOM ------------------------------------------------------------------------------------
-
-
 # -- small exact cases (hand-computed truth) ---------------------------------------------------
 
 def test_unsigned_values_convert_only_when_they_look_unsigned():
@@ -192,6 +189,44 @@ def test_nifti_slope_and_rgba_tiff_and_whole_numbers_on_a_coarse_grid(tmp_path):
     vol = load(tmp_path / "a.tif")
     lum = np.rint(rgba[..., :3].astype(np.float32) @ np.float32([0.299, 0.587, 0.114]))
     np.testing.assert_array_equal(vol.hu, lum.astype(np.int16))
+
+
+def test_nifti_scaled_to_unsigned_looking_values_stays_and_tiny_voxels(tmp_path):
+    import nibabel as nib
+    import nrrd
+
+    err = core.errors.FaceTissueError
+    raw = np.zeros((4, 3, 2), np.int16)
+    raw[0] = 600  # scaled by 2: 0 and 1200, as raw unsigned CT numbers would look
+    img = nib.Nifti1Image(raw, np.eye(4))
+    img.header.set_slope_inter(2.0, 0.0)
+    nib.save(img, str(tmp_path / "s.nii"))
+    vol = load(tmp_path / "s.nii")
+    # a scale in the header says the values are what they mean: no unsigned guess
+    np.testing.assert_array_equal(vol.hu, 2 * raw.T.astype(np.int32))
+    assert not any("1024" in n for n in vol.notes)
+    assert not any("no sform or qform" in n for n in vol.notes)  # it has a frame
+    # voxels of 0.0114 mm (1.5e-15 m^3) are small but real; of 0.0099 mm, degenerate
+    nrrd.write(str(tmp_path / "tiny.nrrd"), np.zeros((2, 2, 2), np.int16),
+               {"space directions": np.eye(3) * 0.0114})
+    assert load(tmp_path / "tiny.nrrd").shape == (2, 2, 2)
+    nrrd.write(str(tmp_path / "tiny.nrrd"), np.zeros((2, 2, 2), np.int16),
+               {"space directions": np.eye(3) * 0.0099})
+    with pytest.raises(err, match="degenerate"):
+        load(tmp_path / "tiny.nrrd")
+    bad = np.eye(3)
+    bad[1, 1] = np.nan
+    nrrd.write(str(tmp_path / "nan.nrrd"), np.zeros((2, 2, 2), np.int16),
+               {"space directions": bad})
+    with pytest.raises(err, match="are not a 3x3 matrix"):
+        load(tmp_path / "nan.nrrd")
+    # only raw NRRD data can be read coarser (gzip is nrrd's default)
+    nrrd.write(str(tmp_path / "z.nrrd"), np.zeros((4, 4, 4), np.int16), {})
+    with pytest.raises(err, match="only raw-encoded NRRD data can be read coarser"):
+        load(tmp_path / "z.nrrd", voxel_size_mm=2.0)
+
+
+# -- DICOM ------------------------------------------------------------------------------------
 
 
 def test_too_big_for_memory_refused_before_reading(tmp_path):
