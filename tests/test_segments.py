@@ -400,6 +400,29 @@ def test_a_bakes_substeps_split_each_frame(monkeypatch):
                                          (1 / 20, 1.0), (1 / 40, 0.75), (1 / 40, 1.0)])
 
 
+def test_the_reported_points_by_hand(monkeypatch):
+    """On MediaPipe's face the prediction reports points: the skin's move, the bone's
+    under it and their ratio (None where the bone stays). Here on the slab, its points
+    named as if it were one."""
+    seg = core.segments
+    ms, sim = _rigid_case()
+    n = int(np.sqrt(ms.n))
+    ij = np.arange(ms.n)
+    centre = (np.abs(ij // n - n // 2) <= 1) & (np.abs(ij % n - n // 2) <= 1)
+    patch = seg.Segment("patch", np.flatnonzero(centre), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 2 * MM]))
+    mid, edge = ms.n // 2, 0
+    monkeypatch.setattr(seg, "REPORT_POINTS", {"middle": mid, "corner": edge})
+    monkeypatch.setattr(seg.mediapipe, "is_mediapipe", lambda count, triangles: True)
+    p = seg.predict(sim, [patch], [lift], increments=1)
+    skin = np.linalg.norm(p.skin - ms.positions[:ms.n], axis=1)
+    d, b, ratio = p.report["middle"]
+    assert d == pytest.approx(skin[mid], abs=1e-15) and b == pytest.approx(2 * MM, abs=1e-15)
+    assert ratio == pytest.approx(skin[mid] / (2 * MM), rel=1e-12) and 0.5 < ratio < 1
+    d, b, ratio = p.report["corner"]
+    assert b == 0.0 and ratio is None and d == pytest.approx(skin[edge], abs=1e-15)
+
+
 def test_rigid_motion_is_exactly_invariant():
     seg = core.segments
     ms, sim = _rigid_case()
