@@ -53,8 +53,6 @@ def total_energy(sim, x, v, a, guarded=True):
     return sim.energy(x, a, guarded=guarded) + 0.5 * float(np.sum(sim.mass[:, None] * v * v))
 
 
-# -- one model ---------------------------------------------------------------------------------
-
 # -- the energy by hand and its derivatives by differences -------------------------------------
 
 def _pressed(ms, seed=5):
@@ -253,6 +251,39 @@ def test_a_bakes_steps_and_a_steppers_state_by_hand(monkeypatch):
     with pytest.raises(core.errors.FaceTissueError, match="at least one substep"):
         list(simulation.animate(sim, lambda f: None, [1], substeps=0))
 
+
+def test_a_solve_when_conjugate_gradients_run_out_and_the_preview_keeps_its_own():
+    """With one CG iteration allowed a step, Newton goes on with a factorisation made
+    where it is (as far from the rest Hessian): the same steady state. The preview keeps
+    the factorisations it makes, under its own key, and repeated updates converge."""
+    simulation = core.simulation
+    ms = build(slab(7, bump=0.0005))
+    muscle = [a_muscle(ms, force=0.5)]
+    want = simulation.steady_state(simulation.Simulation(ms, muscle, plane_nearest(-0.0005)),
+                                   {"test": 1.0})
+    assert want.converged
+    sim = simulation.Simulation(ms, muscle, plane_nearest(-0.0005))
+    original = simulation.CG_LIMIT
+    simulation.CG_LIMIT = 1
+    preview = simulation.Preview(simulation.Simulation(ms, muscle, plane_nearest(-0.0005)), 2)
+    kept = {}
+    try:
+        got = simulation.steady_state(sim, {"test": 1.0})
+        for _ in range(8):  # the preview, made to factorise on its way
+            skin = preview.update({"test": 1.0})
+            if preview.last.preconditioner is not None:
+                kept["preview"] = preview.last.preconditioner
+    finally:
+        simulation.CG_LIMIT = original
+    assert got.converged and got.factorisations >= 1
+    assert any(status == "limit" for *_r, status, _reach in got.history)
+    np.testing.assert_allclose(got.skin, want.skin, atol=1e-3 * MM)
+    assert preview.sim._kept == kept and "preview" in kept
+    assert preview.last.converged
+    np.testing.assert_allclose(skin, want.skin, atol=1e-3 * MM)
+
+
+# -- one model ---------------------------------------------------------------------------------
 
 def test_export_and_simulation_share_one_builder(tmp_path):
     ex, msm = core.export, core.mass_spring
