@@ -174,6 +174,110 @@ def test_activations_presets_and_checks_by_hand():
         mus.linear_muscle(ms, "p", -1, 8)
 
 
+def _slab_landmarks():
+    """The template's landmark groups on a 15 x 15 slab of 4 mm (vertex 15 i + j at
+    x = 4 (i - 7) mm, y = 4 (j - 7) mm): the mouth low (j = 4), the brows high (j = 11),
+    the patient's left at +x; the left mouth corner a group of three along y."""
+    at = {"mouth_corner": (9, 4), "zygoma": (12, 7), "infraorbital": (10, 8),
+          "upper_lip": (8, 5), "mandible": (10, 1), "masseter": (13, 4),
+          "lower_incisors": (8, 2), "chin": (8, 0), "forehead_inner": (8, 14),
+          "forehead_outer": (11, 14), "brow_inner": (8, 11), "brow_middle": (10, 11),
+          "brow_outer": (11, 11), "nasal_root": (8, 9), "brow_corrugator": (9, 11)}
+    groups = {"mouth_middle": [7 * 15 + 4]}
+    for name, (i, j) in at.items():
+        groups[f"{name}.L"] = [15 * i + j]
+        groups[f"{name}.R"] = [15 * (14 - i) + j]
+    groups["mouth_corner.L"] = [15 * 9 + 3, 15 * 9 + 4, 15 * 9 + 5]
+    return groups
+
+
+def test_the_template_and_the_sliding_tissue_on_landmark_groups():
+    mus, err = core.muscles, core.errors.FaceTissueError
+    ms = slab_ms()
+    lm = _slab_landmarks()
+    assert set(lm) == set(mus.landmark_names())
+    muscles = mus.template(ms, landmarks=lm)
+    names = {f"{m[0]}.{s}" for m in mus.TEMPLATE for s in "LR"} | {"orbicularis_oris"}
+    assert {m.name for m in muscles} == names and len(muscles) == 17
+    by = {m.name: m for m in muscles}
+    p = ms.positions
+    n = ms.n
+    z = by["zygomaticus_major.L"]  # zygoma (bone) to the mouth corner (fascia)
+    np.testing.assert_array_equal(z.head, p[2 * n + 15 * 12 + 7])
+    np.testing.assert_array_equal(z.tail, p[n + 15 * 9 + 4])  # the group's middle
+    assert z.zone_angle == pytest.approx(np.radians(15.0)) and z.force == 14.0
+    assert z.fall_off_end == pytest.approx(1.3 * z.length) and z.kind == mus.LINEAR
+    c = by["corrugator.R"]
+    np.testing.assert_array_equal(c.head, p[2 * n + 15 * 6 + 9])
+    np.testing.assert_array_equal(c.tail, p[n + 15 * 5 + 11])
+    assert c.force == 1.5 and c.zone_angle == pytest.approx(np.radians(15.0))
+    assert by["mentalis.L"].zone_angle == pytest.approx(np.radians(20.0))
+    o = by["orbicularis_oris"]
+    left = p[n + np.array(lm["mouth_corner.L"])].mean(axis=0)
+    right = p[n + 15 * 5 + 4]
+    half = 0.5 * (left - right)
+    np.testing.assert_array_equal(o.head, p[7 * 15 + 4])  # the skin's mouth middle
+    np.testing.assert_allclose(o.tail, o.head + 1.25 * half, atol=1e-15)
+    assert o.minor == pytest.approx(0.65 * 1.25 * np.linalg.norm(half)) and o.force == 12.0
+    with pytest.raises(err, match="landmark vertex groups missing: chin.R"):
+        mus.template(ms, landmarks={k: v for k, v in lm.items() if k != "chin.R"})
+    with pytest.raises(err, match=r"landmark 'chin.L': its vertices are not on the face"):
+        mus.template(ms, landmarks={**lm, "chin.L": [ms.n]})
+    with pytest.raises(err, match="neither MediaPipe's canonical topology"):
+        mus.template(ms)
+    # sliding: the lips inside orbicularis' ellipse (10 mm across, 6.5 mm up and down,
+    # about the mouth's middle at y = -12 mm), the forehead from 5 mm under the lowest
+    # brow (y = 16 mm) up, but the slab's edge and the ring inside it
+    outer = p[:n]
+    sliding = mus.sliding_vertices(outer, ms.triangles, lm)
+    i, j = np.divmod(np.arange(n), 15)
+    x, y = 4.0 * (i - 7), 4.0 * (j - 7)
+    lips = (x / 10.0) ** 2 + ((y + 12.0) / 6.5) ** 2 < 1.0
+    forehead = (y + 12.0 >= 28.0 - 5.0) & (i >= 2) & (i <= 12) & (j <= 12)
+    np.testing.assert_array_equal(sliding, lips | forehead)
+    assert lips.sum() >= 5 and forehead.sum() >= 20
+    with pytest.raises(err, match="MediaPipe's topology or with the landmark groups"):
+        mus.sliding_vertices(outer, ms.triangles)
+    openings, soft = mus.soft_parts(outer, ms.triangles, lm)
+    assert openings is None and np.array_equal(soft, sliding)
+    assert mus.soft_parts(outer, ms.triangles) == (None, None)
+
+
+def test_zone_wide_behind_the_head_and_heads_on_the_exo_surface():
+    from shapes import plane_wall
+
+    mus, err = core.muscles, core.errors.FaceTissueError
+    ms = slab_ms()
+    n = 15
+    # a zone of 150 degrees reaches behind the head (mu past 90 degrees)
+    m = mus.linear_muscle(ms, "m", 7 * n + 5, 7 * n + 9, zone_angle=np.radians(150))
+    z = mus.zone(ms, m)
+    p = ms.positions[z.nodes] - m.head
+    axis = (m.tail - m.head) / m.length
+    behind = p @ axis < -1e-9
+    assert behind.any()
+    # Waters' weights by hand over all the fascia (the angular part past 90 degrees)
+    q = ms.positions[ms.n:2 * ms.n] - m.head
+    dist = np.linalg.norm(q, axis=1)
+    mu = np.arccos(np.clip(q @ axis / np.maximum(dist, 1e-12), -1, 1))
+    rs, rf = m.radii
+    w = np.where(mu < np.radians(150), np.cos(mu / np.radians(150) * np.pi / 2), 0.0) * np.where(
+        dist <= rs, np.cos((1 - dist / rs) * np.pi / 2),
+        np.cos(np.clip((dist - rs) / (rf - rs), 0, 1) * np.pi / 2))
+    w *= mus.node_areas(ms)[ms.n:2 * ms.n]
+    got = np.zeros(ms.n)
+    got[z.nodes - ms.n] = z.weights
+    np.testing.assert_allclose(got, np.where(w > 1e-9 * w.max(), w, 0) / w[w > 1e-9 * w.max()]
+                               .sum(), rtol=1e-10, atol=1e-15)
+    # the head checked against the exo-surface when there is one (a plane 1 mm above)
+    wall = core.registration.bvh_nearest(*plane_wall(z=0.001))
+    mus.check(ms, mus.Muscle("h", mus.LINEAR, m.head + [0, 0, 2.9e-3], m.tail), wall)
+    with pytest.raises(err, match="head is 2.1 mm off the skull's exo-surface"):
+        mus.check(ms, mus.Muscle("h", mus.LINEAR, m.head + [0, 0, 3.1e-3], m.tail), wall)
+    with pytest.raises(err, match=r"share a name: \['m'\]$"):
+        mus.MuscleForces.of(ms, [m, m, mus.linear_muscle(ms, "other", 7 * n + 5, 7 * n + 9)])
+
+
 def test_waters_zone():
     mus = core.muscles
     ms = slab_ms()

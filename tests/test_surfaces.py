@@ -183,6 +183,30 @@ def test_a_ball_either_handed_is_outward_and_decimated_to_its_target():
                                         outer_only=False, target_faces=0))
 
 
+def test_progress_names_the_slices_and_no_triangle_is_degenerate():
+    """Voxels exactly at the threshold make zero-area triangles unless marching cubes is
+    told not to; the progress names each slab's slices of the scan's."""
+    s = core.surfaces
+    n = 2 * s.SLAB_SLICES + 5
+    hu = np.full((n, 12, 10), -1000, np.int16)
+    hu[3:n - 3, 3:9, 3:7] = 1000
+    hu[np.random.default_rng(0).random(hu.shape) < 0.15] = 0  # voxels at the threshold
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "block")
+    seen = []
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "block", outer_only=False,
+                                           target_faces=0), seen.append)
+    v = surf.vertices.astype(np.float64)
+    f = surf.faces
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
+                                axis=1)
+    assert area.min() > 0
+    slabs = [p.message for p in seen if p.message.startswith("marching cubes")]
+    # bone (above 0) from slice 3: the region from one before, slabs of SLAB_SLICES
+    assert slabs[0] == f"marching cubes, slices 2-{2 + s.SLAB_SLICES} of {n}"
+    assert slabs[1:] == [f"marching cubes, slices {2 + s.SLAB_SLICES}-{n - 3} of {n}"]
+    assert seen[-1].fraction == 1.0 and seen[0].fraction == 0.0
+
+
 def test_accuracy_against_analytic_surfaces(phantom, phantom_import):
     """Decimated to 50k triangles, both surfaces stay near the truth (measured: bone 0.177 /
     0.292 mm, skin 0.180 / 0.303 mm, median / 95th percentile)."""
