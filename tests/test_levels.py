@@ -142,6 +142,22 @@ def phantom_2mm():
     return phantom, run(phantom.volume())
 
 
+def test_the_picture_and_the_sample_by_hand():
+    lv = core.levels
+    assert lv.histogram_picture(np.ones(8), 0.0, 1.0, 0.5, 0.2).shape == (256, 256, 4)
+    skin_c, bone_c = (0.95, 0.55, 0.45, 1.0), (0.98, 0.95, 0.80, 1.0)
+    # levels on the range's very ends: drawn in the first and the last column
+    img = lv.histogram_picture(np.ones(8), 0.0, 7.0, bone=7.0, skin=0.0, size=(8, 20))
+    np.testing.assert_allclose(img[:, 0], np.broadcast_to(skin_c, (20, 4)))
+    np.testing.assert_allclose(img[:, 6:8], np.broadcast_to(bone_c, (20, 2, 4)))
+    assert not np.isclose(img[:, 1:6], skin_c).all(axis=-1).any()
+    # a 400^3 scan on a lattice of stride 3 (the smallest within 4 million voxels)
+    big = np.broadcast_to(np.int16(0), (400, 400, 400))
+    assert lv._sample(big).size == 134 ** 3
+    assert lv._sample(np.broadcast_to(np.int16(0), (158, 158, 158))).size == 158 ** 3
+    assert lv._sample(np.broadcast_to(np.int16(0), (159, 159, 159))).size == 80 ** 3  # 4.02 M
+
+
 @pytest.mark.slow  # in make test-slow: keeps make test under 5 minutes
 def test_auto_levels_on_a_cone_beam_like_scan_match_the_hu_surfaces(phantom_2mm):
     """Undecimated, both meshes sit on the same voxel edges: a vertex's distance to the
