@@ -278,6 +278,34 @@ def test_zone_wide_behind_the_head_and_heads_on_the_exo_surface():
         mus.MuscleForces.of(ms, [m, m, mus.linear_muscle(ms, "other", 7 * n + 5, 7 * n + 9)])
 
 
+def test_the_templates_table_and_its_ends():
+    """The standard set as the notes give it (zone angle in degrees, Rf / Rs, force N),
+    and a template muscle's ends: the head's bone node and the tail's fascia node."""
+    mus = core.muscles
+    lin = mus.LINEAR
+    assert mus.TEMPLATE == [
+        ("zygomaticus_major", lin, "zygoma", "mouth_corner", 15.0, 1.3, 14.0),
+        ("levator_labii_superioris", lin, "infraorbital", "upper_lip", 15.0, 1.3, 4.0),
+        ("depressor_anguli_oris", lin, "mandible", "mouth_corner", 15.0, 1.3, 8.0),
+        ("risorius", lin, "masseter", "mouth_corner", 15.0, 1.3, 8.0),
+        ("mentalis", lin, "lower_incisors", "chin", 20.0, 1.3, 4.0),
+        ("frontalis_inner", lin, "forehead_inner", "brow_inner", 20.0, 1.3, 9.0),
+        ("frontalis_outer", lin, "forehead_outer", "brow_outer", 20.0, 1.3, 9.0),
+        ("corrugator", lin, "nasal_root", "brow_corrugator", 15.0, 1.3, 1.5)]
+    assert mus.SPHINCTER_TEMPLATE == ("orbicularis_oris", 1.25, 0.65, 12.0)
+    ms = slab_ms()
+    by = {m.name: m for m in mus.template(ms, landmarks=_slab_landmarks())}
+    for name, _kind, _head, _tail, angle, reach, force in mus.TEMPLATE:
+        for side in "LR":
+            m = by[f"{name}.{side}"]
+            assert m.zone_angle == pytest.approx(np.radians(angle)) and m.force == force
+            assert m.fall_off_end == pytest.approx(reach * m.length)
+    z = by["zygomaticus_major.L"]
+    assert z.attachment == 2 * ms.n + 15 * 12 + 7 and z.insertion == ms.n + 15 * 9 + 4
+    f = by["frontalis_inner.R"]
+    assert f.attachment == 2 * ms.n + 15 * 6 + 14 and f.insertion == ms.n + 15 * 6 + 11
+
+
 def test_waters_zone():
     mus = core.muscles
     ms = slab_ms()

@@ -207,6 +207,58 @@ def test_progress_names_the_slices_and_no_triangle_is_degenerate():
     assert seen[-1].fraction == 1.0 and seen[0].fraction == 0.0
 
 
+def _plate_case(plate_width, thick=10):
+    """A head (a box 50 mm front to back, 40 mm across) with a plate ``thick`` mm thick
+    pressed on its back, ``plate_width`` mm across; slices 3 mm apart, 1 mm voxels in plane
+    (2 mm blocks), rows toward the back (+y), columns across (+x)."""
+    cols = plate_width + 20
+    hu = np.full((20, 90 + thick, cols), -1000, np.int16)
+    mid = cols // 2
+    hu[2:18, 20:70, mid - 20:mid + 20] = 0  # the head
+    hu[:, 70:70 + thick, 10:10 + plate_width] = 0  # the plate
+    affine = np.zeros((4, 4))
+    affine[0, 2], affine[1, 1], affine[2, 0], affine[3, 3] = 0.001, 0.001, 0.003, 1.0
+    return core.volume.Volume(hu, affine, "plate"), mid
+
+
+def test_a_plate_on_the_head_is_a_couch_only_when_wide():
+    """A couch is a thin band 100 mm wide or more beside the body (here its two wings
+    beside the head: 80 mm of a plate 120 mm wide, 120 of one 160 wide)."""
+    s = core.surfaces
+    narrow, mid = _plate_case(120)
+    body = s.body_region(narrow, -300.0)
+    full = body.fine(0, 19, slice(0, 100), slice(0, narrow.hu.shape[2]))
+    assert full[10, 75, 15] and full[10, 40, mid]  # the plate's wing is the body's
+    wide, mid = _plate_case(160)
+    body = s.body_region(wide, -300.0)
+    full = body.fine(0, 19, slice(0, 100), slice(0, wide.hu.shape[2]))
+    assert not full[:, 74:80, :].any() and full[10, 40, mid]  # a couch: taken out
+    assert not full[10, 40, 5]  # nor is the air beside it the body's
+    # a couch 24 mm thick is still thinner than 30 mm: taken out too
+    thick, mid = _plate_case(160, thick=24)
+    full = s.body_region(thick, -300.0).fine(0, 19, slice(0, 114), slice(0, 180))
+    assert not full[:, 74:94, :].any() and full[10, 40, mid]
+
+
+def test_body_blocks_are_solid_with_half_their_voxels():
+    """A block of 2 x 2 x 2 voxels is solid with 4 or more above the threshold; the body
+    is the solid blocks and one block of margin."""
+    s = core.surfaces
+    for above, reaches in ((4, True), (3, False)):
+        hu = np.full((18, 16, 16), -1000, np.int16)  # a last slab of 2 slices
+        hu[4:12, 4:12, 4:12] = 0  # blocks 2 to 5 solid
+        block = np.zeros((2, 2, 2), bool)
+        block.flat[:above] = True
+        hu[12:14, 6:8, 6:8][block] = 0  # block (6, 3, 3): solid with 4
+        vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "b")
+        coarse = s.body_region(vol, -300.0).coarse
+        want = np.zeros((9, 8, 8), bool)
+        want[1:7, 1:7, 1:7] = True
+        if reaches:
+            want[5:8, 2:5, 2:5] = True
+        np.testing.assert_array_equal(coarse, want, err_msg=str(above))
+
+
 def test_accuracy_against_analytic_surfaces(phantom, phantom_import):
     """Decimated to 50k triangles, both surfaces stay near the truth (measured: bone 0.177 /
     0.292 mm, skin 0.180 / 0.303 mm, median / 95th percentile)."""
