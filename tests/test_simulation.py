@@ -175,6 +175,12 @@ def test_the_gradient_and_hessian_are_the_energys_derivatives():
         np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
     # the gradient is zero on the fixed (bone) nodes
     assert not g[ms.fixed].any()
+    # the line search takes no step uphill (a direction of no descent: t = 0)
+    gf = g[sim.free].ravel()
+    assert sim._line_search(x, gf, gf, e, a, load, inertia, 1.0)[0] == 0.0
+    t, step, _there = sim._line_search(x, -1e-6 * gf / np.abs(gf).max(), gf, e, a, load,
+                                       inertia, 1.0)
+    assert t == 1.0 and np.abs(step).max() == pytest.approx(1e-6)
     # at rest, with nothing pushed: the assembled Hessian (the preconditioner) is exact
     e0, g0, c0 = sim.energy(ms.positions, a, gradient=True)
     v = np.random.default_rng(3).normal(size=sim.dofs)

@@ -234,6 +234,16 @@ def test_a_plate_on_the_head_is_a_couch_only_when_wide():
     full = body.fine(0, 19, slice(0, 100), slice(0, wide.hu.shape[2]))
     assert not full[:, 74:80, :].any() and full[10, 40, mid]  # a couch: taken out
     assert not full[10, 40, 5]  # nor is the air beside it the body's
+    edge, mid = _plate_case(140)  # wings of exactly 100 mm: a couch
+    full = s.body_region(edge, -300.0).fine(0, 19, slice(0, 100), slice(0, 160))
+    assert not full[:, 74:80, :].any() and full[10, 40, mid]
+    # a couch is one in 30% of the slices or more (here 3 of 10 blocks' slices): a plate
+    # in only 2 of them stays the body's
+    for slices, couch in ((6, True), (4, False)):
+        part, mid = _plate_case(160)
+        part.hu[slices:, 70:80] = -1000
+        full = s.body_region(part, -300.0).fine(0, 19, slice(0, 100), slice(0, 180))
+        assert full[2, 75, 15] == (not couch), slices
     # a couch 24 mm thick is still thinner than 30 mm: taken out too
     thick, mid = _plate_case(160, thick=24)
     full = s.body_region(thick, -300.0).fine(0, 19, slice(0, 114), slice(0, 180))
