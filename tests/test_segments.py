@@ -17,6 +17,412 @@ def _rigid_case():
     return ms, core.simulation.Simulation(ms, [], plane_nearest(-0.0005))
 
 
+# -- small exact cases (hand-computed truth, tiny inputs) -------------------------------------
+
+def _synthetic_mediapipe_face():
+    """468 vertices with MediaPipe's topology (each NEIGHBOURS ring as a fan) placed by
+    hand: mouth corners (61, 291) at x -+25 mm, z 0; the inner lip contours 2 mm above
+    and below the slit z = 0.15 |x| from x -20 to 20 mm (their corners 78, 308 on it);
+    the sulcus (18) at z -15 mm; the other vertices on a grid. Symmetric
+    about x = 0, the nose's tip (4) 50 mm in front (-y)."""
+    mp = core.mediapipe
+    fans = [(v, a, b) for v, ring in mp.NEIGHBOURS.items()
+            for a, b in zip(ring, ring[1:] + ring[:1])]
+    tri = np.array(fans)
+    outer = np.zeros((468, 3))
+    xs, zs = np.array([-55, -40, -24, -21, -10, 0, 10, 21, 24, 40, 55]), np.arange(-45, 30, 5)
+    gx, gz = np.meshgrid(xs, zs, indexing="ij")
+    grid = np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel() + 0.5], 1) * MM  # 165 points
+    named = {61: (-25, 0), 291: (25, 0), 18: (0, -15), 4: (0, 0)}
+    upper, lower = np.array(mp.UPPER_LIP_INNER), np.array(mp.LOWER_LIP_INNER)
+    for k, (u, lo) in enumerate(zip(upper, lower)):
+        x = -20 + 4 * k
+        z = 0 if k in (0, 10) else 2
+        # the slit a V: z = 0.15 |x| mm (3 mm at its ends, 0 in the middle)
+        named[int(u)], named[int(lo)] = (x, 0.15 * abs(x) + z), (x, 0.15 * abs(x) - z)
+    rest = [v for v in range(468) if v not in named]
+    # grid points first, then the rest mirrored pairs far above (forehead: z 40 mm +)
+    outer[rest[:len(grid)]] = grid
+    extra = rest[len(grid):]
+    for k, v in enumerate(extra):
+        outer[v] = ((-1) ** k * (30 + k // 2) * MM, 0.0, (40 + k // 2) * MM)
+    for v, (x, z) in named.items():
+        outer[v] = (x * MM, 0.0, z * MM)
+    # the lips' contours not in x order front to back (the slit is read along x)
+    outer[upper, 1] = outer[lower, 1] = ((np.arange(11) * 7) % 11) * 0.1 * MM
+    # the tip in front, the face's mean on x = 0: forward is -y exactly
+    outer[4] = (0.0, -50 * MM, 0.0)
+    if len(extra) % 2:
+        outer[extra[-1], 0] = 0.0
+    inner = outer + np.array([0.0, 10 * MM, 0.0])
+    return outer, inner, tri
+
+
+def test_suggest_cuts_the_mandible_and_chin_where_the_landmarks_put_them():
+    seg, mp = core.segments, core.mediapipe
+    outer, inner, tri = _synthetic_mediapipe_face()
+    assert mp.is_mediapipe(468, tri) and abs(outer[:, 0].mean()) < 1e-12
+    # a vertex exactly at the slit's end (x = -20 mm), between the slit and the cheek's
+    # margin: outside the slit's span, so not on the mandible (10 mm below the corners)
+    edge = [v for v in range(468) if v not in mp.UPPER_LIP_INNER + mp.LOWER_LIP_INNER][-1]
+    outer[edge] = (-20 * MM, 0.0, -5 * MM)
+    edge2 = [v for v in range(468) if v not in mp.UPPER_LIP_INNER + mp.LOWER_LIP_INNER][-2]
+    outer[edge2] = (20 * MM, 0.0, -5 * MM)
+    mandible, chin = seg.suggest(outer, inner, tri)
+    x, z = outer[:, 0] / MM, outer[:, 2] / MM
+    # by hand: between the slit's ends below z = 0, outside below z = -10 mm; the upper
+    # inner contour never, the lower (without its corners) always
+    want = np.where((x > -20) & (x < 20), z < 0.15 * np.abs(x), z < -10)
+    want[list(mp.UPPER_LIP_INNER)] = False
+    want[[v for v in mp.LOWER_LIP_INNER if v not in (78, 308)]] = True
+    assert not want[[edge, edge2]].any()
+    assert mandible.name == "Mandible" and chin.name == "Chin"
+    np.testing.assert_array_equal(mandible.vertices, np.flatnonzero(want))
+    # the chin: below the sulcus (z -15 mm), within the corners' half-width (25 mm)
+    np.testing.assert_array_equal(chin.vertices, np.flatnonzero((z < -15) & (np.abs(x) < 25)))
+    assert 10 < len(chin.vertices) < len(mandible.vertices)
+    np.testing.assert_allclose(mandible.pivot, (inner[234] + inner[454]) / 2, atol=1e-15)
+    np.testing.assert_allclose(chin.pivot, inner[199], atol=0)
+    # the V's bottom counts: grid points 0.5 mm up at x = +-10 mm are under the slit
+    assert want[(np.abs(np.abs(x) - 10) < 1e-9) & (np.abs(z - 0.5) < 1e-9)].sum() == 2
+
+
+def test_jaw_poses_move_the_mandible_their_way():
+    seg, err = core.segments, core.errors.FaceTissueError
+    outer, inner, _tri = _synthetic_mediapipe_face()
+    np.testing.assert_allclose(seg.anterior(outer), [0.0, -1.0, 0.0], atol=1e-12)
+    mandible = seg.Segment("Mandible", np.arange(10), np.array([0.01, 0.08, 0.02]))
+    fwd = seg.jaw_pose("jawForward", mandible, outer, 0.5)
+    np.testing.assert_allclose(fwd.rotation, np.eye(3), atol=0)
+    np.testing.assert_allclose(fwd.translation, [0.0, -2.5 * MM, 0.0], atol=1e-15)
+    np.testing.assert_allclose(seg.jaw_pose("jawLeft", mandible, outer).translation,
+                               [5 * MM, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(seg.jaw_pose("jawRight", mandible, outer, 0.2).translation,
+                               [-1 * MM, 0.0, 0.0], atol=1e-15)
+    for strength in (1.0, 0.25):
+        opened = seg.jaw_pose("jawOpen", mandible, outer, strength)
+        assert opened.angle() == pytest.approx(np.radians(12) * strength, abs=1e-12)
+        np.testing.assert_allclose(opened.apply(mandible.pivot[None])[0], mandible.pivot,
+                                   atol=1e-15)  # about the condyles
+        front = mandible.pivot + np.array([0.0, -0.05, 0.0])  # 5 cm in front: goes down
+        moved = opened.apply(front[None])[0]
+        assert moved[2] - front[2] == pytest.approx(-0.05 * np.sin(np.radians(12) * strength),
+                                                    abs=1e-12)
+        np.testing.assert_allclose(opened.rotation @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0],
+                                   atol=1e-12)  # the axis across (x)
+    # a face of any other count: toward the vertex farthest from the middle
+    blob = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, -0.01, 0.05],
+                     [0.0, -0.03, 0.0]])
+    # the middle (2, -6, 10) mm; the farthest its 4th vertex, (-2, -4, 40) mm off it
+    np.testing.assert_allclose(seg.anterior(blob), np.array([-1.0, -2.0, 0.0]) / np.sqrt(5),
+                               atol=1e-12)
+    with pytest.raises(err, match="no forward direction"):
+        seg.anterior(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.01], [0.0, 0.0, -0.01]]))
+    with pytest.raises(err, match="unknown jaw pose 'jawUp'"):
+        seg.jaw_pose("jawUp", mandible, outer)
+    for bad in (-0.1, 1.1):
+        with pytest.raises(err, match="outside 0-1"):
+            seg.jaw_pose("jawOpen", mandible, outer, bad)
+    seg.jaw_pose("jawOpen", mandible, outer, 0.0)  # the ends are allowed
+    seg.jaw_pose("jawOpen", mandible, outer, 1.0)
+
+
+def test_small_rigid_helpers_exactly():
+    from scipy.spatial.transform import Rotation
+
+    seg = core.segments
+    # an Empty's matrix, turned any way and scaled: its rotation (a determinant of 1 in
+    # floating point may be a hair under 1: no mirror)
+    for r in Rotation.random(20, random_state=4).as_matrix():
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = 1.5 * r, (1.0, 2.0, 3.0)
+        got = seg.Rigid.from_matrix(m)
+        np.testing.assert_allclose(got.rotation, r, atol=1e-12)
+        np.testing.assert_array_equal(got.translation, [1.0, 2.0, 3.0])
+    shift = seg.Rigid(np.eye(3), np.array([3.0, -6.0, 9.0]))
+    assert shift.angle() == 0.0 and not shift.is_identity() and seg.Rigid().is_identity()
+    np.testing.assert_allclose(shift.part(1 / 3).translation, [1.0, -2.0, 3.0], atol=1e-15)
+    assert seg.Rigid(np.eye(3), np.full(3, 1e-12)).is_identity()
+    assert not seg.Rigid(np.eye(3), np.array([0.0, 2e-12, 0.0])).is_identity()
+    quarter = seg.Rigid.about([1.0, 0.0, 0.0], (0.0, 0.0, 2.0), np.pi / 2, (0.0, 0.0, 0.5))
+    np.testing.assert_allclose(quarter.apply([[2.0, 0.0, 0.0]]), [[1.0, 1.0, 0.5]], atol=1e-15)
+    assert quarter.angle() == pytest.approx(np.pi / 2, abs=1e-12)
+    half = quarter.part(0.5)  # 45 degrees about the same axis, half the slide
+    assert half.angle() == pytest.approx(np.pi / 4, abs=1e-12)
+    np.testing.assert_allclose(half.apply([[1.0, 0.0, 7.0]]), [[1.0, 0.0, 7.25]], atol=1e-14)
+    np.testing.assert_allclose(seg.Rigid(np.eye(3) * 0.0 + np.diag([1.0, -1.0, -1.0])).angle(),
+                               np.pi, atol=1e-12)
+    # between: a quarter of the way from the quarter turn to a pure shift
+    a, b = quarter, shift
+    q = seg.between(a, b, 0.0)
+    np.testing.assert_allclose(q.rotation, a.rotation, atol=1e-12)
+    np.testing.assert_allclose(q.translation, a.translation, atol=1e-12)
+    q = seg.between(a, b, 1.0)
+    np.testing.assert_allclose(q.translation, b.translation, atol=1e-12)
+    # increments: 4 degrees or 3 mm each, at most 64
+    assert seg.increments_for([seg.Rigid()]) == 1
+    assert seg.increments_for([seg.Rigid.about([0, 0, 0], angle=np.radians(10))]) == 3
+    assert seg.increments_for([seg.Rigid.about([0, 0, 0], angle=np.radians(8))]) == 2
+    assert seg.increments_for([seg.Rigid(np.eye(3), np.array([0.0, 7e-3, 0.0])),
+                               seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1e-3]))]) == 3
+    assert seg.increments_for([seg.Rigid(np.eye(3), np.array([1.0, 0.0, 0.0]))]) == 64
+
+
+def test_labels_carry_and_flips_by_hand():
+    seg = core.segments
+    big = seg.Segment("Mandible", np.array([0, 1, 2, 3]), np.zeros(3))
+    small = seg.Segment("Chin", np.array([2, 3]), np.zeros(3))
+    for order in ([big, small], [small, big]):
+        lab = seg.labels(6, order)
+        k_big, k_small = order.index(big), order.index(small)
+        np.testing.assert_array_equal(lab, [k_big, k_big, k_small, k_small, -1, -1])
+    # carried: every layer's node of a labelled vertex (n = 2, three layers)
+    pos = np.arange(18, dtype=float).reshape(6, 3)
+    up = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 100.0]))
+    got = seg.carried(pos, 2, np.array([-1, 0]), [up])
+    np.testing.assert_array_equal(got[[1, 3, 5], 2] - pos[[1, 3, 5], 2], 100.0)
+    np.testing.assert_array_equal(got[[0, 2, 4]], pos[[0, 2, 4]])
+    # flips: a triangle turned over; one turned 180 degrees by its own bone is no flip;
+    # one turned exactly 90 degrees is; a degenerate one never
+    rest = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0]])
+    tri = np.array([[0, 1, 2], [3, 4, 5]])
+    real_flipped = seg.flipped_triangles
+
+    def flipped(r, now, *args):  # the same, away from the origin (a corner is no normal)
+        return real_flipped(r + [0.5, 0.3, 0.2], now + [0.5, 0.3, 0.2], *args)
+    over = rest.copy()
+    over[2, 1] = -1.0
+    np.testing.assert_array_equal(flipped(rest, over, tri), [True, False])
+    np.testing.assert_array_equal(flipped(rest, rest, tri), [False, False])
+    side = rest.copy()
+    side[2] = (0.0, 0.0, 1.0)  # normal now -y: 90 degrees from +z
+    assert flipped(rest, side, tri)[0]
+    side[2] = (0.0, 0.01, 1.0)  # just under 90: no flip
+    assert not flipped(rest, side, tri)[0]
+    turn = seg.Rigid.about([0, 0, 0], (1.0, 0.0, 0.0), np.pi)
+    turned = turn.apply(rest)
+    lab = np.array([0, 0, 0, -1, -1, -1])
+    assert flipped(rest, turned, tri)[0]
+    assert not flipped(rest, turned, tri, lab, [turn]).any()
+    # the majority: two of three corners on the turned bone decide
+    for lab in ([0, 0, -1, -1, -1, -1], [0, -1, 0, -1, -1, -1], [-1, 0, 0, -1, -1, -1]):
+        assert not flipped(rest, turned, tri, np.array(lab), [turn])[0], lab
+    assert flipped(rest, turned, tri, np.array([0, -1, -1, 0, 0, 0]), [turn])[0]
+
+
+def test_bone_force_and_torn_guards_by_hand():
+    seg = core.segments
+    ms, sim = _rigid_case()
+    k = float(np.median(ms.stiffness))
+    assert seg.bone_force(sim, []) == 0.0
+    assert seg.bone_force(sim, [seg.Rigid()]) == 0.0
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 3 * MM, 4 * MM]))
+    assert seg.bone_force(sim, [seg.Rigid(), lift]) == pytest.approx(k * 5 * MM, rel=1e-12)
+    # a turn: the bone node farthest from the axis moves most (the slab's corner)
+    turn = seg.Rigid.about([0.0, 0.0, 0.0], (0.0, 0.0, 1.0), np.pi / 3)
+    corner = np.abs(ms.positions[2 * ms.n:, :2]).max(axis=0)
+    assert seg.bone_force(sim, [turn]) == pytest.approx(k * np.hypot(*corner), rel=1e-12)
+    # two segments split at x = 0: the bone triangles across the cut are torn, so the
+    # guards on them (the bone-to-fascia wedge and the whole prism) are off above them
+    n = ms.n
+    x = ms.positions[:n, 0]
+    lab = (x > 1e-9).astype(int)
+    left = (x < -1e-9)
+    seg.pose(sim, lab, [seg.Rigid(), seg.Rigid()])
+    across = np.flatnonzero((x[ms.triangles] > 1e-9).any(axis=1)
+                            & (x[ms.triangles] < 1e-9).any(axis=1))
+    rows = sim.unguarded.any(axis=1)
+    lower = np.sort(sim.guard[rows, :3] - 2 * n, axis=1)
+    assert len(across) == 2 * 8 and rows.sum() == 2 * len(across)
+    assert set(map(tuple, lower)) == set(map(tuple, np.sort(ms.triangles[across], axis=1)))
+    assert not sim.unguarded[:, :3].any() and sim.unguarded[rows, 3:].all()
+    assert left.any()
+    seg.pose(sim, np.zeros(n, int), [seg.Rigid()])  # all on one piece: none torn
+    assert not sim.unguarded.any()
+    seg.reset(sim)
+    assert not sim.unguarded.any() and np.array_equal(sim.anchor, sim.x0)
+
+
+class _Recorder:
+    """A stepper that records each step (its activations, the bone's pose, the state it
+    began from) and converges only in steps of ``converges_at`` of a frame or shorter."""
+
+    def __init__(self, h, log, sim, converges_at):
+        self.h, self.log, self.sim, self.converges_at = h, log, sim, converges_at
+        self.state = ("start", h)
+
+    def step(self, activations, carry=None):
+        from types import SimpleNamespace
+
+        began = self.state
+        self.log.append((self.h, float(activations[0]), began, float(self.sim.anchor[0, 0])))
+        self.state = ("after", self.h, float(activations[0]))
+        return SimpleNamespace(converged=self.h <= self.converges_at + 1e-12)
+
+
+def test_a_substep_that_does_not_converge_is_taken_again_in_halves():
+    seg = core.segments
+    ms, sim = _rigid_case()
+    lab = np.zeros(ms.n, int)
+    b0 = [seg.Rigid()]
+    b1 = [seg.Rigid(np.eye(3), np.array([0.4, 0.0, 0.0]))]
+    a0, a1 = np.array([0.0]), np.array([1.0])
+    x0 = float(sim.x0[0, 0])
+    for converges_at, want in ((1.0, [1.0]), (0.5, [1.0, 0.5, 1.0]),
+                               (0.25, [1.0, 0.5, 0.25, 0.5, 1.0, 0.75, 1.0]),
+                               (0.0, [1.0, 0.5, 0.25, 0.5, 1.0, 0.75, 1.0])):
+        log = []
+        top = _Recorder(1.0, log, sim, converges_at)
+        halves = [_Recorder(0.5, log, sim, converges_at), _Recorder(0.25, log, sim,
+                                                                   converges_at)]
+        solve, taken = seg._substep(sim, top, halves, lab, a0, a1, b0, b1, 0.0, 1.0)
+        # each step's activation is its end's fraction, the bone posed there
+        assert [a for _h, a, _b, _x in log] == want, converges_at
+        np.testing.assert_allclose([x - x0 for *_r, x in log], np.array(want) * 0.4,
+                                   atol=1e-12)
+        assert taken == {1.0: 1, 0.5: 2, 0.25: 4, 0.0: 4}[converges_at]
+        assert solve.converged == (converges_at > 0)
+        if converges_at < 1.0:
+            # the halves begin where the failed step began, the frame goes on from the last
+            assert log[1][2] == ("start", 1.0) and top.state == halves[0].state
+            assert top.state[2] == 1.0
+    seg.reset(sim)
+
+
+def test_a_bakes_refinement_steppers_halve_the_step(monkeypatch):
+    seg, simulation = core.segments, core.simulation
+    made = []
+
+    class Recording(simulation.Stepper):
+        def __init__(self, sim, h, *args, **kwargs):
+            made.append(self)
+            super().__init__(sim, h, *args, **kwargs)
+
+    monkeypatch.setattr(simulation, "Stepper", Recording)
+    ms, sim = _rigid_case()
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1 * MM]))
+    frames = list(seg.animate(sim, None, [everything], lambda f: [lift], [1], fps=10,
+                              substeps=2))
+    assert len(frames) == 1 and frames[0].solve.converged
+    np.testing.assert_allclose([s.h for s in made], [1 / 20, 1 / 40, 1 / 80], rtol=1e-12)
+    k = float(np.median(ms.stiffness))
+    assert all(s.force_scale == pytest.approx(k * 1 * MM, rel=1e-9) for s in made)
+    np.testing.assert_allclose(frames[0].skin, lift.apply(ms.positions[:ms.n]), atol=1e-4 * MM)
+    with pytest.raises(core.errors.FaceTissueError, match="positive frame rate"):
+        list(seg.animate(sim, None, [everything], lambda f: [lift], [1], fps=0))
+    with pytest.raises(core.errors.FaceTissueError, match="at least one substep"):
+        list(seg.animate(sim, None, [everything], lambda f: [lift], [1], substeps=0))
+    assert list(seg.animate(sim, None, [everything], lambda f: [lift], [])) == []
+
+
+def _folding(monkeypatch, sim, folds):
+    """The first ``folds`` increments' starts fold a prism (as a bone's move too fast for
+    the tissue does): no start, and the tissue where it is folds too."""
+    seg = core.segments
+    real_start, real_energy = seg._start, sim.energy
+    state = {"calls": 0, "fold": False, "at": []}
+
+    def start(sim_, x, rigid, a, lu, labels):
+        state["calls"] += 1
+        state["fold"] = state["calls"] <= folds
+        state["at"].append(float(sim_.anchor[2 * sim_.n, 2] - sim_.x0[2 * sim_.n, 2]))
+        return None if state["fold"] else real_start(sim_, x, rigid, a, lu, labels)
+
+    def energy(x, a, *args, **kwargs):
+        if state["fold"] and not args and not kwargs:
+            state["fold"] = False
+            return np.inf
+        return real_energy(x, a, *args, **kwargs)
+
+    monkeypatch.setattr(seg, "_start", start)
+    monkeypatch.setattr(sim, "energy", energy)
+    return state
+
+
+def test_a_folding_increment_is_halved_then_lengthened_again(monkeypatch):
+    seg = core.segments
+    ms, sim = _rigid_case()
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1 * MM]))
+    state = _folding(monkeypatch, sim, folds=2)
+    p = seg.predict(sim, [everything], [lift], increments=4)
+    # a quarter folds, an eighth folds, a sixteenth goes; then an eighth, then quarters
+    np.testing.assert_allclose(np.array(state["at"]) / MM,
+                               [0.25, 0.125, 0.0625, 0.1875, 0.4375, 0.6875, 0.9375, 1.0],
+                               atol=1e-12)
+    assert p.increments == 6 and p.converged
+    np.testing.assert_allclose(p.skin, lift.apply(ms.positions[:ms.n]), atol=1e-4 * MM)
+
+
+def test_a_move_that_folds_even_in_the_smallest_increments_is_refused(monkeypatch):
+    seg = core.segments
+    ms, sim = _rigid_case()
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 1 * MM]))
+    state = _folding(monkeypatch, sim, folds=10 ** 6)
+    # halved from the whole move down to 1 / (4 x 64) of it, and no further
+    with pytest.raises(core.errors.FaceTissueError, match=r"folds a prism at 0\.4% of the way"):
+        seg.predict(sim, [everything], [lift], increments=1)
+    assert len(state["at"]) == 9
+    assert np.array_equal(sim.anchor, sim.x0)  # the model back at rest
+
+
+def test_a_bakes_substeps_split_each_frame(monkeypatch):
+    """Each frame in ``substeps`` equal steps, each taken again in halves when it does
+    not converge: the activations at each step's end, the frames' progress."""
+    from types import SimpleNamespace
+
+    from test_simulation import a_muscle
+
+    seg, simulation = core.segments, core.simulation
+    log = []
+
+    class Stepper:  # converges only in half steps
+        def __init__(self, sim, h):
+            self.h, self.state = h, None
+
+        def step(self, activations, carry=None):
+            log.append((self.h, float(activations[0])))
+            return SimpleNamespace(converged=self.h < 1 / 20 - 1e-12, skin=np.zeros((1, 3)))
+
+    monkeypatch.setattr(simulation, "Stepper", Stepper)
+    ms = core.mass_spring.build(slab(5))
+    sim = core.simulation.Simulation(ms, [a_muscle(ms)], plane_nearest(-0.0005))
+    everything = seg.Segment("all", np.arange(ms.n), np.zeros(3))
+    frames = list(seg.animate(sim, lambda f: {"test": f / 4}, [everything],
+                              lambda f: [seg.Rigid()], [0, 4], fps=10, substeps=2))
+    assert [f.fraction for f in frames] == [0.5, 1.0]
+    assert [f.message for f in frames] == ["frame 0 (1 of 2)", "frame 4 (2 of 2)"]
+    assert all(f.solve.converged and f.solve.substeps == 4 for f in frames)
+    # the second frame: 0 to 1 in two substeps, each failing at its whole length
+    np.testing.assert_allclose(log[6:], [(1 / 20, 0.5), (1 / 40, 0.25), (1 / 40, 0.5),
+                                         (1 / 20, 1.0), (1 / 40, 0.75), (1 / 40, 1.0)])
+
+
+def test_the_reported_points_by_hand(monkeypatch):
+    """On MediaPipe's face the prediction reports points: the skin's move, the bone's
+    under it and their ratio (None where the bone stays). Here on the slab, its points
+    named as if it were one."""
+    seg = core.segments
+    ms, sim = _rigid_case()
+    n = int(np.sqrt(ms.n))
+    ij = np.arange(ms.n)
+    centre = (np.abs(ij // n - n // 2) <= 1) & (np.abs(ij % n - n // 2) <= 1)
+    patch = seg.Segment("patch", np.flatnonzero(centre), np.zeros(3))
+    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 2 * MM]))
+    mid, edge = ms.n // 2, 0
+    monkeypatch.setattr(seg, "REPORT_POINTS", {"middle": mid, "corner": edge})
+    monkeypatch.setattr(seg.mediapipe, "is_mediapipe", lambda count, triangles: True)
+    p = seg.predict(sim, [patch], [lift], increments=1)
+    skin = np.linalg.norm(p.skin - ms.positions[:ms.n], axis=1)
+    d, b, ratio = p.report["middle"]
+    assert d == pytest.approx(skin[mid], abs=1e-15) and b == pytest.approx(2 * MM, abs=1e-15)
+    assert ratio == pytest.approx(skin[mid] / (2 * MM), rel=1e-12) and 0.5 < ratio < 1
+    d, b, ratio = p.report["corner"]
+    assert b == 0.0 and ratio is None and d == pytest.approx(skin[edge], abs=1e-15)
+
+
 def test_rigid_motion_is_exactly_invariant():
     seg = core.segments
     ms, sim = _rigid_case()
