@@ -3,6 +3,7 @@
 import bpy
 
 from ..operators import ct_series
+from ..scene.images import histogram_collection, histogram_image
 from .sidebar import SidebarPanel, next_step
 
 
@@ -55,8 +56,8 @@ class FACETISSUE_PT_ct(SidebarPanel, bpy.types.Panel):
 def draw_histogram(layout, settings) -> None:
     """The last import's histogram with both levels (skin pink, bone ivory), which follow
     the sliders above: where the levels cut the scan's values, at a glance."""
-    coll = ct_series.histogram_collection(settings)
-    image = ct_series.histogram_image()
+    coll = histogram_collection(settings)
+    image = histogram_image()
     if coll is None or image is None:
         return
     box = layout.box()

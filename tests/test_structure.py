@@ -86,3 +86,43 @@ def test_operator_modules_stay_small():
 def test_core_module_names_are_unique():
     names = [p.stem for p in (ROOT / "facetissue_addon").rglob("*.py") if p.stem != "__init__"]
     assert len(names) == len(set(names)), sorted(n for n in names if names.count(n) > 1)
+
+
+def _top_level_names(path: pathlib.Path) -> set[str]:
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for target in (node.targets if isinstance(node, ast.Assign) else [node.target]):
+                names.update(n.id for n in ast.walk(target) if isinstance(n, ast.Name))
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names.update((a.asname or a.name).split(".")[0] for a in node.names)
+    return names
+
+
+def test_every_module_attribute_used_exists():
+    """`module.name` on one of the package's own modules names something that module
+    defines: a function moved to another module is found here, not in an artist's panel
+    (the CT panel's histogram called ct_series.histogram_collection after it moved)."""
+    mods = modules()
+    missing = []
+    for name, path in mods.items():
+        base = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+        tree = ast.parse(path.read_text())
+        aliases = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                up = base[:len(base) - (node.level - 1)]
+                target = ".".join(up + ([node.module] if node.module else []))
+                for alias in node.names:
+                    full = f"{target}.{alias.name}"
+                    if full in mods and not mods[full].name == "__init__.py":
+                        aliases[alias.asname or alias.name] = full
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) \
+                    and node.value.id in aliases:
+                target = aliases[node.value.id]
+                if node.attr not in _top_level_names(mods[target]):
+                    missing.append(f"{name}: {node.value.id}.{node.attr} ({target})")
+    assert not missing, missing
