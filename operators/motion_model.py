@@ -61,18 +61,20 @@ class ModelCache:
 
     def bone_simulation(self, context):
         """The model without muscles (a surgical prediction moves bone only)."""
-        ms, nearest = self.model(context)
+        self.model(context)
+        return self._bone()
+
+    def _bone(self):
         if self.bone is None:
-            self.bone = sim.Simulation(ms, [], nearest, like=self._like())
+            self.bone = sim.Simulation(self.ms, [], self.nearest, like=self._like())
         return self.bone
 
     def _like(self):
         return self.simulation if self.simulation is not None else self.bone
 
-    def warm(self, context):
-        """Build the model, its skull and its rest factorisation now (the tissue was just
-        built, or the muscles placed), so the first expression costs what later ones do."""
-        self.bone_simulation(context).warm()
-
+    def warm(self):
+        """After ``model``: its skull pieces and rest factorisation made now (the muscles
+        were just placed), so the first expression costs what later ones do."""
+        self._bone().warm()
 
 cache = ModelCache()

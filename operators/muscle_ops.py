@@ -54,7 +54,7 @@ class FACETISSUE_OT_add_muscle(bpy.types.Operator):
         else:
             m = mus.sphincter_muscle(ms, name, head, tail, force=self.force)
         write_muscle(context, m)
-        cache.warm(context)
+        cache.warm()
         self.report({'INFO'}, f"muscle {name}: {m.length * 1000:.1f} mm")
         return {'FINISHED'}
 
@@ -80,7 +80,7 @@ class FACETISSUE_OT_add_muscle_template(bpy.types.Operator):
         for m in muscles:
             write_muscle(context, m)
         # the rest factorisation now, while the artist looks: the first expression is warm
-        cache.warm(context)
+        cache.warm()
         self.report({'INFO'}, f"{len(muscles)} muscles in the collection {MUSCLES}")
         return {'FINISHED'}
 

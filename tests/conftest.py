@@ -151,3 +151,19 @@ def read_mesh(path, metres_per_unit: float):
 
     importers = importlib.import_module(f"{ft.__name__}.scene.importers")
     return importers.read_mesh_file(bpy.context, str(path), metres_per_unit)
+
+
+def assert_annotations_resolve(module) -> None:
+    """Every annotation of a core module's functions, classes and their methods resolves
+    (a slip in one, under ``from __future__ import annotations``, fails only here)."""
+    import inspect
+    import typing
+
+    for obj in vars(module).values():
+        if (inspect.isfunction(obj) or inspect.isclass(obj)) \
+                and obj.__module__ == module.__name__:
+            typing.get_type_hints(obj)
+            for member in vars(obj).values() if inspect.isclass(obj) else ():
+                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
+                if inspect.isfunction(f):  # methods, class methods, properties
+                    typing.get_type_hints(f)

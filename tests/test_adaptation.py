@@ -3,7 +3,7 @@ the thickness table."""
 
 import numpy as np
 import pytest
-from conftest import core
+from conftest import assert_annotations_resolve, core
 from shapes import grid
 
 MM = 1e-3
@@ -519,17 +519,7 @@ def test_both_targets_pick_the_scan_unless_it_is_off_or_2_mm_farther():
 
 
 def test_the_annotations_resolve():
-    import inspect
-    import typing
-
-    ad = core.adaptation
-    for obj in vars(ad).values():
-        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == ad.__name__:
-            typing.get_type_hints(obj)
-            for member in vars(obj).values() if inspect.isclass(obj) else ():
-                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
-                if inspect.isfunction(f):  # methods, class methods, properties
-                    typing.get_type_hints(f)
+    assert_annotations_resolve(core.adaptation)
 
 
 def test_the_fits_report_is_its_own_result():

@@ -6,7 +6,7 @@ import io
 
 import numpy as np
 import pytest
-from conftest import core
+from conftest import assert_annotations_resolve, core
 
 MM = 1e-3
 # Where the synthetic generic face's landmark vertices are: (x, z) mm on its front.
@@ -347,17 +347,7 @@ def test_the_reconstruction_reports_its_steps_and_sums_itself_up(exo, table_run)
 
 
 def test_the_annotations_resolve():
-    import inspect
-    import typing
-
-    r = core.reconstruction
-    for obj in vars(r).values():
-        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == r.__name__:
-            typing.get_type_hints(obj)
-            for member in vars(obj).values() if inspect.isclass(obj) else ():
-                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
-                if inspect.isfunction(f):  # methods, class methods, properties
-                    typing.get_type_hints(f)
+    assert_annotations_resolve(core.reconstruction)
 
 
 def test_the_thickness_field_smooths_by_1e_4_by_default():

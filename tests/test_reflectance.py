@@ -4,7 +4,7 @@ the thickness table."""
 
 import numpy as np
 import pytest
-from conftest import core
+from conftest import assert_annotations_resolve, core
 from shapes import grid
 
 
@@ -401,17 +401,7 @@ def test_coverage_unit_or_not_normals_and_the_gate_itself():
 def test_the_annotations_resolve():
     """Every annotation of the module names a type (a slip in one, ``|`` for ``&``, breaks
     the tools that read them)."""
-    import inspect
-    import typing
-
-    rf = core.reflectance
-    for obj in vars(rf).values():
-        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == rf.__name__:
-            typing.get_type_hints(obj)
-            for member in vars(obj).values() if inspect.isclass(obj) else ():
-                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
-                if inspect.isfunction(f):  # methods, class methods, properties
-                    typing.get_type_hints(f)
+    assert_annotations_resolve(core.reflectance)
 
 
 def test_the_limits_themselves_count_as_within():

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import core
+from conftest import assert_annotations_resolve, core
 
 
 def rotation(axis, degrees):
@@ -690,17 +690,7 @@ def test_a_scan_in_place_stays_and_a_noisy_one_is_refused_with_the_figures(head_
 
 
 def test_the_annotations_resolve():
-    import inspect
-    import typing
-
-    reg = core.registration
-    for obj in vars(reg).values():
-        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == reg.__name__:
-            typing.get_type_hints(obj)
-            for member in vars(obj).values() if inspect.isclass(obj) else ():
-                f = getattr(member, "__func__", None) or getattr(member, "fget", None) or member
-                if inspect.isfunction(f):  # methods, class methods, properties
-                    typing.get_type_hints(f)
+    assert_annotations_resolve(core.registration)
 
 
 def test_icp_runs_50_rounds_by_default(face_points):

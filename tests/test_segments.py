@@ -400,17 +400,23 @@ def test_a_bakes_substeps_split_each_frame(monkeypatch):
                                          (1 / 20, 1.0), (1 / 40, 0.75), (1 / 40, 1.0)])
 
 
+def _centre_patch_lifted(ms):
+    """The slab's middle 3 x 3 vertices as a segment, and a 2 mm lift of it."""
+    seg = core.segments
+    n = int(np.sqrt(ms.n))
+    ij = np.arange(ms.n)
+    centre = (np.abs(ij // n - n // 2) <= 1) & (np.abs(ij % n - n // 2) <= 1)
+    return (seg.Segment("patch", np.flatnonzero(centre), np.zeros(3)),
+            seg.Rigid(np.eye(3), np.array([0.0, 0.0, 2 * MM])))
+
+
 def test_the_reported_points_by_hand(monkeypatch):
     """On MediaPipe's face the prediction reports points: the skin's move, the bone's
     under it and their ratio (None where the bone stays). Here on the slab, its points
     named as if it were one."""
     seg = core.segments
     ms, sim = _rigid_case()
-    n = int(np.sqrt(ms.n))
-    ij = np.arange(ms.n)
-    centre = (np.abs(ij // n - n // 2) <= 1) & (np.abs(ij % n - n // 2) <= 1)
-    patch = seg.Segment("patch", np.flatnonzero(centre), np.zeros(3))
-    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 2 * MM]))
+    patch, lift = _centre_patch_lifted(ms)
     mid, edge = ms.n // 2, 0
     monkeypatch.setattr(seg, "REPORT_POINTS", {"middle": mid, "corner": edge})
     monkeypatch.setattr(seg.mediapipe, "is_mediapipe", lambda count, triangles: True)
@@ -449,11 +455,7 @@ def test_rigid_motion_is_exactly_invariant():
 def test_a_moved_patch_pulls_its_neighbours_and_increments_agree():
     seg = core.segments
     ms, sim = _rigid_case()
-    n = int(np.sqrt(ms.n))
-    ij = np.arange(ms.n)
-    centre = (np.abs(ij // n - n // 2) <= 1) & (np.abs(ij % n - n // 2) <= 1)
-    patch = seg.Segment("patch", np.flatnonzero(centre), np.zeros(3))
-    lift = seg.Rigid(np.eye(3), np.array([0.0, 0.0, 2 * MM]))
+    patch, lift = _centre_patch_lifted(ms)
     one = seg.predict(sim, [patch], [lift], increments=1)
     four = seg.predict(sim, [patch], [lift], increments=4)
     assert one.converged and four.converged
@@ -461,7 +463,7 @@ def test_a_moved_patch_pulls_its_neighbours_and_increments_agree():
     # the patch's own skin rides up with its bone (held back by the tissue around: it is
     # 3 x 3 pillars of 4 mm, 10 mm deep), its neighbours less, the edge least
     top = one.skin[mid, 2] - ms.positions[mid, 2]
-    neighbour = mid + 2 * n
+    neighbour = mid + 2 * int(np.sqrt(ms.n))  # two rows over
     rise = one.skin[neighbour, 2] - ms.positions[neighbour, 2]
     print(f"patch lifted 2 mm: its skin {top / MM:.2f} mm, two pillars off {rise / MM:.2f} mm")
     assert 0.05 * MM < rise < top < 2 * MM

@@ -355,7 +355,6 @@ class Simulation:
         normals SKULL_PROBE around q), phi(x) = n.(x - q) + (x - q)^T S (x - q) / 2, the
         signed distance to second order. Smooth, so Newton does not zigzag over the
         facets (whose normals jump), and good for sliding a few centimetres."""
-        self.tie_nodes = np.zeros(0, np.int64)
         if "skull" in self._shared:
             (self.skull_point, self.skull_normal, self.skull_shape, self.skull_rest,
              self.allowed_rest, self.allowed_posed, self.tie_nodes) = self._shared["skull"]
