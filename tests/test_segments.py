@@ -580,7 +580,7 @@ def test_mediapipe_jaw_opens_about_the_condyles(mediapipe):
     # held where the maxilla carries it (the vestibule's fold), the cheeks ride on the
     # mandible from 10 mm below the corners. Untied it went 2.4 mm, down 2.2
     np.testing.assert_allclose([-d[mp.LABRALE_INFERIUS, 2], gap / MM, upper],
-                               [13.03, 12.61, 1.55], atol=0.3)
+                               [13.03, 12.61, 1.55], atol=0.1)
     assert upper < 2.0
 
 
