@@ -11,7 +11,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from conftest import core
+from conftest import SIEMENS_DICOM, core
 from dicom_helpers import (
     NEAR,
     SYNTAXES,
@@ -357,6 +357,94 @@ def test_dicom_errors_name_the_file_and_problem(tmp_path):
         load(tmp_path / "mr")
     with pytest.raises(err, match="is MR, not CT"):
         load(mr[0])
+
+
+def _native_file(path, pixels, bits_allocated, bits_stored, signed, implicit):
+    """One slice whose Pixel Data is the given words, unused high bits and all."""
+    import pydicom
+    from pydicom.dataset import FileMetaDataset
+    from pydicom.uid import (
+        CTImageStorage,
+        ExplicitVRLittleEndian,
+        ImplicitVRLittleEndian,
+        generate_uid,
+    )
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = CTImageStorage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ImplicitVRLittleEndian if implicit else ExplicitVRLittleEndian
+    ds = pydicom.Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
+    ds.SeriesInstanceUID, ds.Modality = generate_uid(), "CT"
+    ds.Rows, ds.Columns = pixels.shape
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit = bits_allocated, bits_stored, bits_stored - 1
+    ds.PixelRepresentation = int(signed)
+    ds.PixelData = pixels.astype(pixels.dtype.newbyteorder("<")).tobytes()
+    ds.add_new(0x7FE10010, "OB", b"\x01\x02")  # a private element after the pixels
+    ds.save_as(path, enforce_file_format=True)
+    return str(path)
+
+
+@pytest.mark.parametrize("implicit", [False, True])
+@pytest.mark.parametrize("kind", ["u16 12 bits", "i16 12 bits", "i16 16 bits", "u8 odd"])
+def test_native_pixels_read_straight_from_the_file_as_pydicom_decodes_them(tmp_path, kind,
+                                                                           implicit):
+    import pydicom
+
+    rng = np.random.default_rng(3)
+    if kind == "u16 12 bits":  # garbage in the 4 unused bits: they must be cleared
+        words = rng.integers(0, 2**16, (7, 9)).astype(np.uint16)
+        want = words & 0x0FFF
+        args = (16, 12, False)
+    elif kind == "i16 12 bits":  # 12-bit two's complement: bit 11 is the sign
+        want = rng.integers(-2048, 2048, (7, 9)).astype(np.int16)
+        words = (want.astype(np.int32) & 0x0FFF | 0x5000).astype(np.uint16).view(np.int16)
+        args = (16, 12, True)
+    elif kind == "i16 16 bits":
+        words = want = rng.integers(-32768, 32768, (7, 9)).astype(np.int16)
+        args = (16, 16, True)
+    else:  # 5 x 5 bytes: the value is padded to an even length
+        words = want = rng.integers(0, 256, (5, 5)).astype(np.uint8)
+        args = (8, 8, False)
+    path = _native_file(tmp_path / "s.dcm", words, *args, implicit)
+    header = core.dicom._header(path)
+    (img,) = core.dicom._images(path, header)
+    assert img.native is not None and img.native[0] == header.pixels_at + (8 if implicit else 12)
+    got = core.dicom.decode_frames(path)[0]
+    assert got.dtype == want.dtype
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got, pydicom.dcmread(path).pixel_array)
+
+
+def test_compressed_and_short_pixels_are_not_read_straight(raw_series, tmp_path):
+    _, paths = raw_series
+    jpeg = transcode_series(paths[:1], str(tmp_path / "rle"), "rle")[0]
+    assert core.dicom._images(jpeg, core.dicom._header(jpeg))[0].native is None
+    # Pixel Data shorter than Rows x Columns: pydicom's read names the damage
+    short = _native_file(tmp_path / "short.dcm", np.zeros((4, 4), np.uint16), 16, 12, False,
+                         False)
+    import pydicom
+
+    ds = pydicom.dcmread(short)
+    ds.Rows = 5
+    ds.save_as(short)
+    assert core.dicom._images(short, core.dicom._header(short))[0].native is None
+
+
+@pytest.mark.data(SIEMENS_DICOM)
+def test_siemens_slices_read_straight_equal_pydicom():
+    import pydicom
+
+    files = sorted(SIEMENS_DICOM.iterdir())
+    for f in files[::70]:
+        (img,) = core.dicom._images(str(f), core.dicom._header(str(f)))
+        at = pydicom.dcmread(f, defer_size=1024).get_item("PixelData", keep_deferred=True)
+        assert img.native == (at.value_tell, "<u2")  # pydicom's own offset of the value
+        np.testing.assert_array_equal(core.dicom.decode_frames(str(f))[0],
+                                      pydicom.dcmread(f).pixel_array)
 
 
 def test_dicom_truncated_slice(tmp_path):

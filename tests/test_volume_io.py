@@ -372,3 +372,34 @@ def test_corrupt_files_are_named(tmp_path):
         with pytest.raises(core.errors.FaceTissueError) as e:
             load(p)
         assert name in str(e.value)
+
+
+@pytest.mark.parametrize("dtype, slope, intercept", [
+    (np.uint16, 1, -1024), (np.uint16, 2, -1024), (np.int16, 1, 0), (np.uint8, 8, -1024),
+    (np.uint16, 1, -32768),  # stored up to 65535: int16 cannot hold the stored values
+    (np.int16, 3, 1000),  # 3 * stored leaves int16 before the intercept brings it back
+])
+def test_store_hu_is_exact_in_int16_where_it_can_be(dtype, slope, intercept):
+    info = np.iinfo(dtype)
+    rng = np.random.default_rng(0)
+    if slope == 3:
+        stored = np.array([-11000, 10000, 0, 7], dtype)  # 3 * -11000 + 1000 = -32000
+    else:
+        lo = max(info.min, int(np.ceil((-32768 - intercept) / slope)))
+        hi = min(info.max, (32767 - intercept) // slope)
+        stored = rng.integers(lo, hi + 1, 50).astype(dtype)
+        stored[:2] = lo, hi  # both ends of the range that fits
+    values = stored.copy()
+    hu = core.volume.store_hu(values, slope, intercept)
+    assert hu.dtype == np.int16
+    np.testing.assert_array_equal(hu, stored.astype(np.int64) * slope + intercept)
+    np.testing.assert_array_equal(values, stored)  # the input is not changed in place
+
+
+def test_store_hu_goes_float_where_int16_cannot_be_exact():
+    stored = np.array([0, 4095], np.uint16)
+    np.testing.assert_array_equal(core.volume.store_hu(stored, 0.5, -1024.25),
+                                  np.float32([-1024.25, 1023.25]))
+    wide = core.volume.store_hu(stored, 10, -1024)  # 40950 - 1024 is past int16
+    assert wide.dtype == np.float32
+    np.testing.assert_array_equal(wide, [-1024, 39926])

@@ -64,6 +64,8 @@ JPEG_2000_FAMILY = {
     "1.2.840.10008.1.2.4.203",
 }
 RLE = "1.2.840.10008.1.2.5"
+IMPLICIT_LITTLE = "1.2.840.10008.1.2"
+EXPLICIT_LITTLE = "1.2.840.10008.1.2.1"
 DEFLATED = "1.2.840.10008.1.2.1.99"
 
 
@@ -92,6 +94,9 @@ class _Image:
     rescale_type: str = ""
     maker: str = ""  # manufacturer, model, image type: what says "cone beam"
     padding: tuple[float, float] | None = None  # stored values, PixelPaddingValue (to limit)
+    # (file offset, dtype) of uncompressed little-endian pixels, found by the header pass:
+    # read straight from the file, with no second parse of the header
+    native: tuple[int, str] | None = None
 
     @property
     def name(self) -> str:
@@ -138,12 +143,22 @@ class SeriesInfo:
         return ", ".join(parts)
 
 
-def _header(path: str):
+@dataclass
+class _Header:
+    ds: object  # pydicom Dataset: the header tags only
+    pixels_at: int  # file offset where reading stopped: the Pixel Data element, if any
+
+
+def _header(path: str) -> _Header | None:
     import pydicom
     from pydicom.errors import InvalidDicomError
 
     try:
-        return pydicom.dcmread(path, stop_before_pixels=True, specific_tags=HEADER_TAGS)
+        with open(path, "rb") as fh:
+            # pydicom stops at Pixel Data and leaves the file there: its offset is kept so
+            # that native pixels are read without a second parse
+            ds = pydicom.dcmread(fh, stop_before_pixels=True, specific_tags=HEADER_TAGS)
+            return _Header(ds, fh.tell())
     except (InvalidDicomError, OSError, EOFError, ValueError, TypeError, KeyError,
             AttributeError):
         # Not a DICOM file (or not one we can parse): the folder may hold other files.
@@ -184,8 +199,37 @@ def _group_item(group, sequence: str):
     return seq[0] if len(seq) else None
 
 
-def _images(path: str, ds) -> list[_Image]:
+def _native(path: str, header: _Header, frames: int, size: tuple[int, int],
+            samples: int) -> tuple[int, str] | None:
+    """Where a single-frame, uncompressed, little-endian, one-sample image's pixels lie,
+    read from the Pixel Data element's own header; None for anything else."""
+    ds = header.ds
+    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "") or "")
+    bits = int(_number(ds.get("BitsAllocated"), 0) or 0)
+    if ts not in (IMPLICIT_LITTLE, EXPLICIT_LITTLE) or frames != 1 or samples != 1 \
+            or bits not in (8, 16):
+        return None
+    with open(path, "rb") as fh:
+        fh.seek(header.pixels_at)
+        head = fh.read(12)
+    if len(head) < 8 or head[:4] != b"\xe0\x7f\x10\x00":  # (7FE0,0010) little-endian
+        return None
+    if ts == IMPLICIT_LITTLE:
+        length, start = int.from_bytes(head[4:8], "little"), 8
+    elif len(head) == 12 and head[4:6] in (b"OW", b"OB"):
+        length, start = int.from_bytes(head[8:12], "little"), 12
+    else:
+        return None
+    nbytes = size[0] * size[1] * bits // 8
+    if length not in (nbytes, nbytes + nbytes % 2):  # undefined length is 0xFFFFFFFF
+        return None
+    signed = int(ds.get("PixelRepresentation", 0) or 0) == 1
+    return header.pixels_at + start, ("<i" if signed else "<u") + str(bits // 8)
+
+
+def _images(path: str, header: _Header) -> list[_Image]:
     """The frames a file holds (one for a single-frame image), or none."""
+    ds = header.ds
     if "SeriesInstanceUID" not in ds:
         return []
     frames = int(_number(ds.get("NumberOfFrames"), 1) or 1)
@@ -217,6 +261,7 @@ def _images(path: str, ds) -> list[_Image]:
         maker=" ".join(_text(ds.get(k)) for k in ("Manufacturer", "ManufacturerModelName",
                                                   "ImageType", "SeriesDescription")).upper(),
     )
+    common["native"] = _native(path, header, frames, common["size"], common["samples"])
     out = []
     for i in range(frames):
         spacing = _float_list(value(i, "PixelMeasuresSequence", "PixelSpacing"), 2)
@@ -375,10 +420,10 @@ def _find(path: str) -> Step[_Found]:
             raise FaceTissueError(f"{folder}: the folder is empty")
     first = None
     if chosen_file is not None:
-        ds = _header(chosen_file)
-        if ds is None:
+        header = _header(chosen_file)
+        if header is None:
             raise FaceTissueError(f"{chosen_file}: not a DICOM file (and not .nrrd, .nii or .tif)")
-        images = _images(chosen_file, ds)
+        images = _images(chosen_file, header)
         if not images:
             raise FaceTissueError(f"{chosen_file}: a DICOM file without a series (no image)")
         first = images[0]
@@ -391,8 +436,8 @@ def _find(path: str) -> Step[_Found]:
     for n, f in enumerate(files):
         if n % 32 == 0:
             yield Progress(0.1 * n / len(files), f"reading DICOM headers ({n}/{len(files)})")
-        ds = _header(f)
-        images = [] if ds is None else _images(f, ds)
+        header = _header(f)
+        images = [] if header is None else _images(f, header)
         if not images:
             skipped += 1
             continue
@@ -646,6 +691,25 @@ def _check_frame(data: bytes, ts: str, img: _Image) -> None:
         raise FaceTissueError(f"{img.path}: damaged pixel data in {img.name}: {problem}")
 
 
+def _read_native(img: _Image) -> np.ndarray | None:
+    """The stored values straight from the file, as pydicom decodes them (unused high bits
+    cleared, or the sign extended); None when the file is shorter than its header says,
+    so that pydicom's read names the damage."""
+    offset, dtype = img.native
+    n = img.size[0] * img.size[1]
+    with open(img.path, "rb") as fh:
+        fh.seek(offset)
+        arr = np.fromfile(fh, dtype, count=n)
+    if arr.size != n:
+        return None
+    bits = arr.dtype.itemsize * 8
+    if img.bits_stored < bits:
+        shift = bits - max(img.bits_stored, 1)
+        np.left_shift(arr, shift, out=arr)
+        np.right_shift(arr, shift, out=arr)
+    return arr.reshape(img.size)
+
+
 class _PixelReader:
     """Decoded frames, one at a time; the file of a multi-frame image stays open."""
 
@@ -702,6 +766,10 @@ class _PixelReader:
 
     def frame(self, img: _Image) -> np.ndarray:
         """Stored values of one frame, (rows, columns), luminance for a colour image."""
+        if img.native is not None:
+            arr = _read_native(img)
+            if arr is not None:
+                return arr
         if img.path != self.path:
             self._open(img)
         try:
@@ -816,8 +884,8 @@ def read_dicom_series(path: str, memory_limit: int | None = None, series_uid: st
 def decode_frames(path: str) -> np.ndarray:
     """Every frame of one DICOM file, checked and decoded: (frames, rows, columns) stored
     values (luminance for colour)."""
-    ds = _header(path)
-    images = [] if ds is None else _images(path, ds)
+    header = _header(path)
+    images = [] if header is None else _images(path, header)
     if not images:
         raise FaceTissueError(f"{path}: not a DICOM image")
     pixels = _PixelReader()

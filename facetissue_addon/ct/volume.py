@@ -265,10 +265,19 @@ def store_hu(values: np.ndarray, slope: float = 1.0, intercept: float = 0.0) -> 
         hi = int(values.max()) * slope + intercept if values.size else 0
         lo, hi = min(lo, hi), max(lo, hi)
         if lo >= -32768 and hi <= 32767:
-            out = values.astype(np.int16 if values.dtype != np.int16 else values.dtype, copy=False)
-            if slope != 1 or intercept != 0:
-                # in int32 so the product cannot wrap before it is back in range
-                out = (values.astype(np.int32) * int(slope) + int(intercept)).astype(np.int16)
-            return out
+            if slope == 1 and intercept == 0:
+                return values.astype(np.int16, copy=False)
+            stored = (int(values.min()), int(values.max())) if values.size else (0, 0)
+            if min(*stored, stored[0] * slope, stored[1] * slope) >= -32768 \
+                    and max(*stored, stored[0] * slope, stored[1] * slope) <= 32767:
+                # every step stays in int16's range, so it is done there, in place
+                out = values.astype(np.int16)
+                if slope != 1:
+                    out *= np.int16(slope)
+                if intercept != 0:
+                    out += np.int16(intercept)
+                return out
+            # in int32 so the product cannot wrap before it is back in range
+            return (values.astype(np.int32) * int(slope) + int(intercept)).astype(np.int16)
     return (values.astype(np.float32) * np.float32(slope) + np.float32(intercept)).astype(
         np.float32, copy=False)
