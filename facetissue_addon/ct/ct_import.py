@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..errors import FaceTissueError
 from ..progress import Progress, Step, scaled
+from .decimation import DecimationWorker
 from .levels import Levels, choose_levels
 from .surfaces import Surface, body_region, iso_surface
 from .volume import Volume
@@ -34,7 +35,8 @@ class CTImport:
 
 def surfaces_from_volume(vol: Volume, bone_threshold: float = 300.0,
                          skin_threshold: float = -300.0,
-                         target_faces: int = 50000) -> Step[tuple[Surface, Surface]]:
+                         target_faces: int = 50000,
+                         parallel: bool = True) -> Step[tuple[Surface, Surface]]:
     if bone_threshold <= skin_threshold:
         raise FaceTissueError(f"the bone threshold ({bone_threshold:g} HU) must be above the "
                               f"skin threshold ({skin_threshold:g} HU)")
@@ -47,10 +49,18 @@ def surfaces_from_volume(vol: Volume, bone_threshold: float = 300.0,
             f"{vol.source}: no skin surface at {skin_threshold:g} HU: the scan's values are "
             f"{float(vol.hu.min()):.0f} to {float(vol.hu.max()):.0f} HU, so nothing is above "
             "the threshold. Choose a threshold inside that range.")
-    bone = yield from scaled(iso_surface(vol, bone_threshold, "bone", outer_only=False,
-                                         target_faces=target_faces, body=body), 0.05, 0.5)
-    skin = yield from scaled(iso_surface(vol, skin_threshold, "skin", outer_only=True,
-                                         target_faces=target_faces, body=body), 0.5, 1.0)
+    # Decimation runs in a second process while this one marches the next slabs.
+    worker = DecimationWorker() if target_faces and parallel else None
+    try:
+        bone = yield from scaled(iso_surface(vol, bone_threshold, "bone", outer_only=False,
+                                             target_faces=target_faces, body=body,
+                                             worker=worker), 0.05, 0.5)
+        skin = yield from scaled(iso_surface(vol, skin_threshold, "skin", outer_only=True,
+                                             target_faces=target_faces, body=body,
+                                             worker=worker), 0.5, 1.0)
+    finally:  # a cancel, an error or the end: the worker ends with the import
+        if worker is not None:
+            worker.close()
     return bone, skin
 
 

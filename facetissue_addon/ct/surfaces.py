@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import FaceTissueError
 from ..progress import Progress, Step
+from .decimation import AGG, DecimationWorker, simplify
 from .volume import MM, Volume
 
 SLAB_SLICES = 16
@@ -279,7 +280,7 @@ class _Chunks:
     """
 
     def __init__(self, affine: np.ndarray, target_faces: int, estimated_faces: int,
-                 centre_mm: np.ndarray):
+                 centre_mm: np.ndarray, worker: DecimationWorker | None = None):
         self.a = affine[:3, :3] / MM
         self.t = affine[:3, 3] / MM - centre_mm
         # scikit-image winds faces with normals toward lower values, and bone and body are
@@ -290,9 +291,12 @@ class _Chunks:
         # takes the whole, so the decimator's memory follows the chunk, not the scan.
         self.keep = min(INTERMEDIATE_FACTOR * target_faces / max(estimated_faces, 1), 1.0)
         self.pending: list[tuple[np.ndarray, np.ndarray, int]] = []
-        self.done: list[tuple[np.ndarray, np.ndarray]] = []
+        # (verts, faces) decimated, or (verts, faces, True) sent to the worker and kept
+        # until its result comes back (decimated here if the worker dies)
+        self.done: list[tuple] = []
         self.raw_faces = 0
         self.seconds_decimation = 0.0
+        self.worker = worker
 
     def add(self, verts: np.ndarray, faces: np.ndarray, first_slice: int):
         self.pending.append((verts, faces, first_slice))
@@ -314,17 +318,37 @@ class _Chunks:
         del v
         if self.flip:
             f = f[:, [0, 2, 1]]
-        if self.target_faces and self.keep < 0.8:
-            import fast_simplification
-
+        f = np.ascontiguousarray(f, dtype=np.int32)
+        if not (self.target_faces and self.keep < 0.8):
+            self.done.append((v_mm, f))
+        elif self.worker is not None and self.worker.submit(v_mm, f, 1 - self.keep):
+            self.done.append((v_mm, f, True))
+        else:
             t = time.perf_counter()
-            v_mm, f = fast_simplification.simplify(v_mm, f, target_reduction=1 - self.keep,
-                                                   agg=8, preserve_border=True)
+            self.done.append(simplify(v_mm, f, 1 - self.keep))
             self.seconds_decimation += time.perf_counter() - t
-        self.done.append((v_mm, np.ascontiguousarray(f, dtype=np.int32)))
+        self._take(2)
+
+    def _take(self, most: int):
+        """Take the worker's results while more than ``most`` chunks wait on it (or while
+        one is ready): this process holds at most that many full-resolution chunks."""
+        t = time.perf_counter()
+        while self.worker is not None and self.worker.waiting and (
+                self.worker.waiting > most or self.worker.ready()):
+            k = next(i for i, d in enumerate(self.done) if len(d) == 3)
+            got = self.worker.result()
+            if got is None:  # the worker died: what it held is decimated here
+                self.worker = None
+                break
+            self.done[k] = got
+        if self.worker is None:
+            self.done = [simplify(d[0], d[1], 1 - self.keep) if len(d) == 3 else d
+                         for d in self.done]
+        self.seconds_decimation += time.perf_counter() - t
 
     def merged(self) -> tuple[np.ndarray, np.ndarray]:
         self.flush()
+        self._take(0)
         if not self.done:
             return np.zeros((0, 3)), np.zeros((0, 3), np.int32)
         offsets = np.cumsum([0] + [len(v) for v, _ in self.done[:-1]])
@@ -472,15 +496,16 @@ def decimate(verts: np.ndarray, faces: np.ndarray, target_faces: int):
         return verts, faces
     reduction = 1.0 - target_faces / len(faces)
     centre = verts.mean(axis=0)  # small coordinates keep float32 quadrics accurate
-    # agg=8 halves the time of the default 7 at the same error (measured on head CTs).
     v, f = fast_simplification.simplify((verts - centre).astype(np.float32),
-                                        faces.astype(np.int32), target_reduction=reduction, agg=8)
+                                        faces.astype(np.int32), target_reduction=reduction,
+                                        agg=AGG)
     return v + centre, f
 
 
 def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
                 target_faces: int, min_piece_fraction: float = 0.002,
-                body: BodyRegion | None = None) -> Step[Surface]:
+                body: BodyRegion | None = None,
+                worker: DecimationWorker | None = None) -> Step[Surface]:
     """One iso-surface in world metres, cleaned and decimated (generator: yields Progress).
 
     ``outer_only`` keeps only the outer body surface: air enclosed in a slice is
@@ -502,7 +527,7 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
     rows, cols = region.crop(region.slices.start, region.slices.stop - 1)
     mid = np.array([(b.start + b.stop) / 2 for b in (region.slices, rows, cols)])
     centre_mm = (affine[:3, :3] @ mid + affine[:3, 3]) / MM  # keeps decimation coordinates small
-    chunks = _Chunks(affine, target_faces, region.estimated_faces, centre_mm)
+    chunks = _Chunks(affine, target_faces, region.estimated_faces, centre_mm, worker)
     filled = yield from _marching_cubes_slabs(hu, region, threshold, outer_only, body, chunks,
                                               0.02, 0.45)
     v_mm, f = chunks.merged()
