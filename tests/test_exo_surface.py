@@ -178,6 +178,23 @@ def test_exo_surface_fills_the_holes_rims_and_painted_cells_only_where_kept():
         exo.exo_surface(radius, frame, "SMOOTH")
 
 
+@pytest.mark.parametrize("fill", ["BIHARMONIC", "BADNESS"])
+def test_the_part_of_a_hole_kept_out_is_no_data_for_the_part_kept(fill):
+    """An 80 mm cylinder with a wide hole that the use mask cuts in two: every cell that
+    is data is 80 mm, so the kept part of the hole is filled to 80 mm. Had the kept-out
+    part's zero radii counted as data, they would pull it toward the axis."""
+    hm, exo = core.heightmap, core.exo_surface
+    frame = hm.CylinderFrame((0.0, 0.0), (0.0, 2 * np.pi), (0.0, 0.126), (64, 128))
+    radius = np.full(frame.shape, 0.08, np.float32)
+    radius[20:41, 60:81] = 0.0
+    keep = np.ones(frame.shape, bool)
+    keep[:, 70:] = False  # the hole's right half and all beyond it
+    rims = hm.hole_rims(radius, frame)
+    verts, tris, count = exo.exo_surface(radius, frame, fill, keep=keep)
+    assert count == (rims & keep).sum() > 21 * 10 and len(verts) == 64 * 70 + 2
+    np.testing.assert_allclose(np.hypot(verts[:-2, 0], verts[:-2, 1]), 0.08, atol=1e-6)
+
+
 def test_closed_exo_surface_over_the_holes(skull, phantom):
     exo = core.exo_surface
     v, f = skull

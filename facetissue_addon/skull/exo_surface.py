@@ -149,18 +149,19 @@ def exo_surface(radius: np.ndarray, frame: CylinderFrame, fill: str = "BIHARMONI
     """The closed exo-surface of a height map: (vertices, triangles, cells filled).
 
     Every fill recomputes the holes and their rims, and the cells ``painted`` in the
-    bad mask; cells not in ``keep`` (the use mask) are left out of the surface.
+    bad mask; cells not in ``keep`` (the use mask) are left out of the surface. Bad cells
+    left out are filled too, though not kept: as data, a hole's zero radius would pull
+    the kept cells beside it toward the axis. The count is of the cells kept.
     """
     if fill not in FILLS:
         raise FaceTissueError(f"unknown fill {fill!r}: use one of {', '.join(FILLS)}")
     bad = hole_rims(radius, frame)
     if painted is not None:
         bad |= painted
-    if keep is not None:
-        bad &= keep  # cells left out need no value
     fill_cells = fill_biharmonic if fill == "BIHARMONIC" else fill_by_badness
     filled = fill_cells(radius, bad, frame.full_circle)
     if keep is not None:
         filled = np.where(keep, filled, 0.0)
+        bad &= keep
     verts, tris = grid_mesh(filled, frame, keep)
     return verts, tris, int(bad.sum())
