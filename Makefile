@@ -54,8 +54,14 @@ test-blender:
 # modal import, Esc cancels, progress in the status bar, one undo removes the import.
 test-gui:
 	$(TOOLS_PYTHON) tools/build.py --platform linux-x64 --cli "$(BLENDER) --command extension"
+	@mkdir -p demo/out/gui
+	# Blender prints an error in a panel's draw or a handler and goes on: a traceback in
+	# its log fails the session too
 	HOME=$$(mktemp -d) $(BLENDER) --factory-startup --enable-event-simulate \
-	  --python tests/gui_session.py -- $$(ls dist/facetissue-*-linux_x64.zip | tail -1) demo/out/gui
+	  --python tests/gui_session.py -- $$(ls dist/facetissue-*-linux_x64.zip | tail -1) \
+	  demo/out/gui > demo/out/gui/blender.log 2>&1; code=$$?; cat demo/out/gui/blender.log; \
+	if grep -n "Traceback" demo/out/gui/blender.log; then \
+	  echo "GUI-CHECK FAIL a traceback in Blender's log (above)"; exit 1; fi; exit $$code
 
 demo: venv
 	$(PY) demo/run_demo.py $(DEMO_ARGS)
