@@ -62,8 +62,11 @@ class FACETISSUE_OT_import_scan(bpy.types.Operator, ImportHelper):
         with removed_on_error():
             obj, guess = import_mesh(context, path, self.units, self.scale, ct_skin_size(context))
             # a scan's loose pieces (a hand, hair, the chair) are not the face; its pieces
-            # are told after the vertices a format split are one again
-            merged = merge_duplicates(obj) if self.role == 'SCAN' else 0
+            # are told after the vertices a format split are one again. A face is joined
+            # only from the formats that split every mesh (STL, glTF): an OBJ or PLY face
+            # keeps its vertices as made, coincident ones too (lips modelled closed)
+            splits = path.lower().endswith((".stl", ".glb", ".gltf"))
+            merged = merge_duplicates(obj) if self.role == 'SCAN' or splits else 0
             pieces, loose = keep_largest_piece(obj) if self.role == 'SCAN' else (0, 0)
         if self.role == 'SCAN':
             s.scan = obj

@@ -485,3 +485,44 @@ def test_a_split_scan_registers_from_a_random_pose_and_unit(head_scene, tmp_path
           f"{np.percentile(err, 95) * 1000:.4f} mm")
     # measured 0.0021 / 0.0030 (STL), 0.0019 / 0.0030 mm (glTF), in bpy 5.0 and Blender 4.3
     assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0036e-3
+
+
+@pytest.mark.parametrize("kind", ["glb", "stl", "obj"])
+def test_a_face_from_a_splitting_format_is_one_surface_again(bpy_scene, tmp_path, kind):
+    """A face given as glTF or STL (every triangle on its own, as these formats split a
+    mesh) is joined where its file split it; an OBJ face keeps its vertices as made,
+    coincident ones too (a closed mouth's lips can be)."""
+    import scan_cases as sc
+
+    bpy = bpy_scene
+    md = __import__(f"{ft.__name__}.scene.meshes", fromlist=["x"])
+    v, f = sc.face_scan()
+    path = tmp_path / f"face.{kind}"
+    if kind == "glb":
+        corners = v[f].reshape(-1, 3)
+        right = np.repeat(v[f].mean(axis=1)[:, 0] > 0, 3)
+        write_glb(path, v[:, [0, 2, 1]] * [1, 1, -1], f,
+                  _scan_uv(corners, right) * [1.0, -1.0] + [0.0, 1.0], _scan_colour(corners))
+    elif kind == "stl":
+        write_binary_stl(path, v, f)
+    else:  # two coincident vertices: one corner of the first triangle copied
+        copy = np.concatenate([v, v[f[0, :1]]])
+        faces = f.copy()
+        faces[0, 0] = len(v)
+        path.write_text("".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in copy)
+                        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces))
+    assert bpy.ops.facetissue.import_scan(filepath=str(path), role='FACE', units='METERS',
+                                          ) == {'FINISHED'}
+    me = bpy.context.scene.facetissue.face.data
+    assert len(me.polygons) == len(f)
+    assert len(me.vertices) == len(v) + (kind == "obj")
+    # one surface: every inner edge has two triangles (a split file would give none)
+    tris = md.mesh_triangles(me)
+    e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    _u, counts = np.unique(e, axis=0, return_counts=True)
+    assert (counts == 2).mean() > 0.9
+    if kind == "glb":  # the seam's corners keep their own island's UVs
+        loops, _starts = md.mesh_polygons(me)
+        p = md.world_vertices(bpy.context.scene.facetissue.face)[loops]
+        right = np.repeat(p.reshape(-1, 3, 3).mean(axis=1)[:, 0] > 0, 3)
+        np.testing.assert_allclose(md.uv_array(me), _scan_uv(p, right), atol=1e-5)
