@@ -16,7 +16,7 @@ import sys
 
 BUNDLED = {"skimage", "scipy", "fast_simplification", "pydicom", "nrrd", "nibabel", "tifffile",
            "PIL", "imageio", "networkx", "lazy_loader", "meshio", "rich", "pylibjpeg", "libjpeg",
-           "_libjpeg", "openjpeg", "_openjpeg", "rle", "threadpoolctl"}
+           "_libjpeg", "openjpeg", "_openjpeg", "rle", "threadpoolctl", "cvxopt"}
 
 
 class OnlyFrom(importlib.abc.MetaPathFinder):
@@ -49,6 +49,7 @@ def main(zip_path, nrrd_path):
     bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
                                              enable_on_install=True)
     assert module in bpy.context.preferences.addons, "not enabled after install"
+    import cvxopt
     import fast_simplification
     import libjpeg
     import meshio
@@ -62,10 +63,11 @@ def main(zip_path, nrrd_path):
     import tifffile
 
     for m in (skimage, fast_simplification, pydicom, nrrd, nibabel, tifffile, meshio, pylibjpeg,
-              libjpeg, openjpeg, rle):
+              libjpeg, openjpeg, rle, cvxopt):
         assert m.__file__.startswith(blocker.root), f"{m.__name__} came from {m.__file__}"
         print(f"bundled: {m.__name__} {getattr(m, '__version__', '')} from the extension")
     check_codecs()
+    check_cholmod()
     assert bpy.ops.facetissue.import_ct(filepath=nrrd_path, target_faces=3000) == {'FINISHED'}
     s = bpy.context.scene.facetissue
     assert s.ct_bone is not None and len(s.ct_bone.data.polygons) > 1000
@@ -96,6 +98,24 @@ def main(zip_path, nrrd_path):
     bpy.ops.extensions.package_uninstall(repo_index=index, pkg_id="facetissue")
     assert not os.path.exists(os.path.join(repo_dir, "facetissue")), "files left after uninstall"
     print("INSTALL-CHECK OK")
+
+
+def check_cholmod():
+    """The factorisations go through the bundled CHOLMOD, and solve as SuperLU does."""
+    import numpy as np
+    import scipy.sparse as sp
+
+    cholesky = importlib.import_module("bl_ext.user_default.facetissue.facetissue_addon."
+                                       "cholesky")
+    n = 200
+    a = sp.random(n, n, density=0.05, random_state=1)
+    spd = (a @ a.T + sp.eye(n)).tocsc()
+    b = np.arange(n, dtype=np.float64)
+    f = cholesky.factor_spd(spd)
+    assert f.method == "CHOLMOD", f.method
+    x = f.solve(b)
+    assert np.allclose(x, cholesky.factor_spd(spd, "SUPERLU").solve(b), atol=1e-10)
+    print("cholesky: CHOLMOD from the bundled cvxopt")
 
 
 def check_codecs():

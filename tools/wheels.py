@@ -37,6 +37,8 @@ PLATFORM_TAGS = {
 
 
 REQUIREMENTS = ("requirements.txt", "requirements-nodeps.txt")
+# Optional accelerators without wheels for some platforms: the code falls back there.
+NOT_ON = {"cvxopt": ("macos-arm64", "macos-x64")}
 
 
 def bundled_requirements() -> list[str]:
@@ -69,7 +71,8 @@ def download(platforms: list[str], force: bool = False) -> None:
             for tag in PLATFORM_TAGS[platform]:
                 cmd += ["--platform", tag]
             # importlib-resources is only needed below Python 3.12.
-            wanted = [r for r in reqs if not (py >= "3.12" and r.startswith("importlib-resources"))]
+            wanted = [r for r in reqs if not (py >= "3.12" and r.startswith("importlib-resources"))
+                      and platform not in NOT_ON.get(r.split("==")[0], ())]
             print(f"wheels: {platform} cp{py.replace('.', '')}: {len(wanted)} packages", flush=True)
             subprocess.run(cmd + wanted, check=True)
     missing = _missing(platforms)

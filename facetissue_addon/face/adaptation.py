@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..cholesky import factor_spd
 from ..errors import FaceTissueError
 from ..geometry import closest_on_mesh, welded
 from ..progress import Progress, Step, scaled
@@ -276,12 +277,8 @@ def _pcg_solve(system, rhs, lu, start, tolerance=1e-10, iterations=200):
 
 
 def factor(system):
-    """SuperLU of the symmetric positive definite system (symmetric mode: no pivoting
-    across the diagonal, an order of magnitude less fill on irregular meshes)."""
-    from scipy.sparse.linalg import splu
-
-    return splu(system.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True})
+    """The symmetric positive definite system factored (``cholesky.factor_spd``)."""
+    return factor_spd(system)
 
 
 def adapt(vertices: np.ndarray, triangles: np.ndarray, nearest: Nearest,
@@ -381,6 +378,7 @@ def adapt(vertices: np.ndarray, triangles: np.ndarray, nearest: Nearest,
                 new = factored[1].solve(rhs)
             else:  # the matches changed a little: the stage's factorisation preconditions
                 new = _pcg_solve(system.tocsr(), rhs, factored[1], x)
+            new[loose] = x0[loose]  # exactly, not to the solver's round-off
             # A round may fold a thin part (the lips' slit, an eyelid) over itself: there
             # the vertices go only part of the way.
             new = _unfolded(x0, x, new, tris, topo, thin, generic_fronts)

@@ -50,6 +50,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..cholesky import factor_spd
 from ..errors import FaceTissueError
 from ..face import mediapipe
 from ..geometry import cross
@@ -689,9 +690,9 @@ class Simulation:
         self._factor("static", self.x0, np.zeros(len(self.muscles.muscles)), None, None)
 
     def factorise(self, x, a, contact=None, inertia_diag=None):
-        """One sparse LU factorisation of the Hessian at ``x`` (SuperLU, symmetric mode)."""
-        lu = spla.splu(self.hessian(x, a, contact, inertia_diag), permc_spec="MMD_AT_PLUS_A",
-                       diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        """One sparse factorisation of the (positive part of the) Hessian at ``x``
+        (``cholesky.factor_spd``: CHOLMOD where installed, else SuperLU)."""
+        lu = factor_spd(self.hessian(x, a, contact, inertia_diag))
         self.factorisations += 1
         return lu
 

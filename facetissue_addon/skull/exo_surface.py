@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..cholesky import factor_spd
 from ..errors import FaceTissueError
 from .heightmap import CylinderFrame, hole_rims
 
@@ -80,8 +81,6 @@ def fill_biharmonic(radius: np.ndarray, bad: np.ndarray, wrap: bool) -> np.ndarr
     with a third less fill than scikit-image's general LU, in a quarter of the time on a
     head's 171k unknowns (the same cells to float32, but a few at its last bit).
     """
-    from scipy.sparse.linalg import splu
-
     if bad.all():
         raise FaceTissueError("every cell of the height map is bad: nothing to fill from")
     if not bad.any():
@@ -93,8 +92,7 @@ def fill_biharmonic(radius: np.ndarray, bad: np.ndarray, wrap: bool) -> np.ndarr
     unknown, known = np.flatnonzero(mask), np.flatnonzero(~mask)
     system = _biharmonic_system((radius.shape[0], radius.shape[1] + 2 * pad))[unknown]
     rhs = -(system[:, known] @ img[known])
-    factor = splu(system[:, unknown].tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                  options={"SymmetricMode": True})
+    factor = factor_spd(system[:, unknown])
     # clipped to the good cells' range as scikit-image does: rows with no good cell overshoot
     img[unknown] = np.clip(factor.solve(rhs), img[known].min(), img[known].max())
     return img.reshape(radius.shape[0], -1)[:, pad:pad + radius.shape[1]].astype(np.float32)
