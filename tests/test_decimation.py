@@ -149,3 +149,22 @@ def test_the_import_with_its_worker_equals_the_import_without():
         np.testing.assert_array_equal(a.vertices, b.vertices)
         np.testing.assert_array_equal(a.faces, b.faces)
         assert 2900 <= len(a.faces) <= 3000
+
+
+def test_a_process_that_is_not_the_worker_is_never_sent_a_chunk(monkeypatch, tmp_path):
+    """An embedding whose executable runs something else (a Blender whose sys.executable
+    is Blender): it never says hello, so no chunk is written to it (it would never read
+    one) and the import decimates here."""
+    d = core.decimation
+    fake = tmp_path / "python-fake"
+    fake.write_text("#!/bin/sh\nexec sleep 30\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr(d.sys, "executable", str(fake))
+    monkeypatch.setattr(d, "HELLO_WAIT", 0.5)
+    worker = d.DecimationWorker()
+    assert worker.alive
+    v, f = _open_sheet(10)
+    assert not worker.submit(v, f, 0.5)
+    assert not worker.alive and worker.proc is None
+    monkeypatch.setattr(d.sys, "executable", "/usr/bin/blender")
+    assert d.DecimationWorker().proc is None  # not a Python: not even started

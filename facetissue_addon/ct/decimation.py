@@ -60,8 +60,15 @@ def _read(stream, n: int):
     return out
 
 
+HELLO = b"facetissue decimation 1\n"  # the worker's first line: it is this file, running
+WAIT = 120.0  # seconds a chunk may take before its worker counts as hung
+HELLO_WAIT = 30.0  # seconds the worker may take to start (numpy imported)
+
+
 def serve(stdin, stdout) -> None:
     """The worker's loop: b"D" and (verts, faces, reduction) in, (verts, faces) out."""
+    stdout.write(HELLO)
+    stdout.flush()
     while stdin.read(1) == b"D":
         verts, faces, reduction = _read(stdin, 3)
         _write(stdout, *simplify(verts, faces, float(reduction[0])))
@@ -75,11 +82,14 @@ class DecimationWorker:
         self._results: queue.Queue = queue.Queue()
         self._sent = 0
         self._taken = 0
+        self._greeted = threading.Event()
         import fast_simplification  # its folder goes on the worker's path
 
         paths = [os.path.dirname(os.path.dirname(m.__file__)) for m in (fast_simplification, np)]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(paths + [p for p in [env.get("PYTHONPATH")] if p])
+        if not os.path.basename(sys.executable).lower().startswith("python"):
+            return  # an embedding whose executable is not Python (Blender itself): here
         try:
             self.proc = subprocess.Popen([sys.executable, "-s", __file__], stdin=subprocess.PIPE,
                                          stdout=subprocess.PIPE, env=env)
@@ -91,6 +101,10 @@ class DecimationWorker:
         self._reader.start()
 
     def _read_results(self, stdout):
+        if stdout.readline() != HELLO:  # not our worker (or it failed to start)
+            self._results.put(None)
+            return
+        self._greeted.set()
         try:
             while True:
                 self._results.put(_read(stdout, 2))
@@ -102,7 +116,9 @@ class DecimationWorker:
         return self.proc is not None and self.proc.poll() is None
 
     def submit(self, verts: np.ndarray, faces: np.ndarray, reduction: float) -> bool:
-        if not self.alive:
+        # a process that never said it is the worker would never read what is sent
+        if not self.alive or not self._greeted.wait(timeout=HELLO_WAIT):
+            self.close()
             return False
         try:
             self.proc.stdin.write(b"D")
@@ -125,7 +141,10 @@ class DecimationWorker:
         """The next chunk's (verts, faces), or None when the worker has died."""
         if self._taken >= self._sent:
             raise RuntimeError("no chunk was sent")  # a slip in the caller, not the data
-        got = self._results.get()
+        try:
+            got = self._results.get(timeout=WAIT)
+        except queue.Empty:  # hung: ended, and the chunks are decimated here
+            got = None
         if got is None:
             self._results.put(None)  # every later result fails the same way
             self.close()
@@ -146,7 +165,7 @@ class DecimationWorker:
         except subprocess.TimeoutExpired:  # busy with a chunk no one will take (cancelled)
             proc.kill()
             proc.wait()
-        self._reader.join()
+        self._reader.join(timeout=5)  # a stray child may hold the pipe: the thread is a daemon
         proc.stdout.close()
 
 
