@@ -57,3 +57,9 @@ def test_slips_of_the_caller_are_named():
     f = ch.factor_spd(_spd(10))
     with pytest.raises(ValueError, match="3 rows, the matrix 10"):
         f.solve(np.ones(3))
+
+
+def test_annotations_resolve():
+    from conftest import assert_annotations_resolve
+
+    assert_annotations_resolve(core.cholesky)

@@ -168,3 +168,9 @@ def test_a_process_that_is_not_the_worker_is_never_sent_a_chunk(monkeypatch, tmp
     assert not worker.alive and worker.proc is None
     monkeypatch.setattr(d.sys, "executable", "/usr/bin/blender")
     assert d.DecimationWorker().proc is None  # not a Python: not even started
+
+
+def test_annotations_resolve():
+    from conftest import assert_annotations_resolve
+
+    assert_annotations_resolve(core.decimation)
