@@ -249,16 +249,16 @@ def bvh_nearest(vertices: np.ndarray, faces: np.ndarray) -> Nearest:
 
 def tree_nearest(tree) -> Nearest:
     """Nearest surface points and their face normals on a built BVHTree."""
-    from mathutils import Vector
 
     def nearest(points: np.ndarray):
-        q = np.empty_like(points)
-        n = np.empty_like(points)
-        for i, p in enumerate(points):
-            loc, nor, _index, _dist = tree.find_nearest(Vector(p))
-            q[i] = loc
-            n[i] = nor
-        return q, n
+        points = np.asarray(points, np.float64)
+        # BVHTree answers one point at a time: plain tuples in and out keep the loop to
+        # the queries (numpy rows made into Vectors, one by one, cost as much again)
+        found = [tree.find_nearest(p)[:2] for p in points.tolist()]
+        if not found:
+            return np.empty_like(points), np.empty_like(points)
+        out = np.array(found, np.float64)  # (K, 2, 3): locations, normals
+        return out[:, 0], out[:, 1]
 
     return nearest
 
