@@ -3,16 +3,16 @@ sparse factorisation of the same model's Hessian, measured in the same run.
 
     .venv/bin/python bench/bench_simulation.py [--face 3400] [--frames 100] [--small 468]
 
-The tissue: the phantom's face (the front of its skin ellipsoid, --face vertices, so
-3 x --face mass-spring nodes) over its skull ellipsoid, 11-17 mm thick; four linear
-muscles (cheeks and brows, left and right, 8 N, 15 degree zones) at full activation
-move the skin up to about 5 mm. The peer: one SuperLU factorisation of the rest Hessian
-on the free DOFs (what every solve starts from). Timed: the steady state cold (the
-model built, its factorisation made) and warm (the factorisation kept, another
-activation set), a --frames bake at 24 fps (backward Euler, one step a frame,
-activations ramped over a second), and the live preview (2 Newton steps per update,
-warm-started) on a --small vertex face (MediaPipe's size). Goals: steady state <= 1 s,
-bake <= 30 s, preview >= 10 updates/s. Each time is the best of three runs.
+The tissue: the phantom's face (the front of its skin ellipsoid, --face vertices, so 3 x
+--face mass-spring nodes) over its skull ellipsoid, 11-17 mm thick; four linear muscles
+(cheeks and brows, left and right, 8 N, 15 degree zones) at full activation move the
+skin up to about 5 mm. The peer: one SuperLU factorisation of the rest Hessian on the
+free DOFs (what every solve starts from); ours is CHOLMOD where installed. Timed: the
+steady state cold (the model built, its factorisation made) and warm (the factorisation
+kept, another activation set), a --frames bake at 24 fps (backward Euler, one step a
+frame, activations ramped over a second), and the live preview (2 Newton steps per
+update, warm-started) on a --small vertex face (MediaPipe's size). Goals: steady state
+<= 1 s, bake <= 30 s, preview >= 10 updates/s. Each time is the best of three runs.
 """
 
 import argparse
@@ -94,7 +94,13 @@ def main():
           f"({len(sim.free):,} free, {sim.dofs:,} DOFs), {len(ms.springs):,} springs, "
           f"{len(ms.wedges):,} prism layers")
 
+    hessian = sim.hessian(sim.x0, np.zeros(len(names)))
+
     def factorise():
+        """The peer: scipy's sparse direct factorisation (SuperLU) of the rest Hessian."""
+        core.cholesky.factor_spd(hessian, "SUPERLU")
+
+    def factorise_ours():
         sim.factorise(sim.x0, np.zeros(len(names)))
 
     def cold():
@@ -109,6 +115,8 @@ def main():
         return sim_mod.steady_state(fresh, full)
 
     t_factor = best_of(factorise)
+    t_ours = best_of(factorise_ours)
+    method = core.cholesky.factor_spd(hessian).method
     last = {}
     t_cold = best_of(lambda: last.setdefault("cold", cold()))
     sim_mod.steady_state(sim, full)  # the factorisation kept from here on
@@ -121,7 +129,9 @@ def main():
     print(f"  steady state: {solve.iterations} Newton steps, {solve.linear_iterations} CG, "
           f"largest skin move {moved:.1f} mm, "
           f"{int(sim_mod.inverted_prisms(ms, solve.positions).sum())} inverted")
-    print(f"  peer: one sparse factorisation      {t_factor * 1000:8.1f} ms  1.00")
+    print(f"  peer: one SuperLU factorisation     {t_factor * 1000:8.1f} ms  1.00")
+    print(f"  ours: the Hessian made, {method:8s}  {t_ours * 1000:8.1f} ms  "
+          f"{t_ours / t_factor:.2f}")
     print(f"  steady state, cold (build, factor)  {t_cold * 1000:8.1f} ms  "
           f"{t_cold / t_factor:.2f}")
     print(f"  steady state, warm (factor kept)    {t_warm * 1000:8.1f} ms  "
@@ -150,7 +160,7 @@ def main():
     small_names = [m.name for m in small.muscles.muscles]
     preview = sim_mod.Preview(small, iterations=2)
     t0 = time.perf_counter()
-    small.factorise(small.x0, np.zeros(len(small_names)))
+    core.cholesky.factor_spd(small.hessian(small.x0, np.zeros(len(small_names))), "SUPERLU")
     t_small_factor = time.perf_counter() - t0
     preview.update({k: 0.0 for k in small_names})  # its factorisation, once
     levels = np.concatenate([np.linspace(0, 1, 11), np.linspace(1, 0, 11)])
@@ -161,7 +171,7 @@ def main():
 
     t_drag = best_of(drag) / len(levels)
     print(f"\npreview: {_ms.n:,} face vertices, {len(_ms.positions):,} nodes")
-    print(f"  peer: one sparse factorisation      {t_small_factor * 1000:8.1f} ms  1.00")
+    print(f"  peer: one SuperLU factorisation     {t_small_factor * 1000:8.1f} ms  1.00")
     print(f"  preview update (slider step 0.1)    {t_drag * 1000:8.1f} ms  "
           f"{t_drag / t_small_factor:.2f}  ({1 / t_drag:.0f} updates/s)")
 
