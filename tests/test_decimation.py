@@ -174,3 +174,17 @@ def test_annotations_resolve():
     from conftest import assert_annotations_resolve
 
     assert_annotations_resolve(core.decimation)
+
+
+def test_a_chunk_is_decimated_at_aggressiveness_8_with_its_border_kept():
+    """agg 8 halves the time of fast-simplification's default 7 at the same error
+    (measured on head CTs); the border is kept so the next chunk welds on."""
+    import fast_simplification
+
+    v, f = _open_sheet(40, 0)
+    want_v, want_f = fast_simplification.simplify(v, f, target_reduction=0.75, agg=8,
+                                                  preserve_border=True)
+    got_v, got_f = core.decimation.simplify(v, f, 0.75)
+    np.testing.assert_array_equal(got_v, want_v)
+    np.testing.assert_array_equal(got_f, want_f)
+    assert got_f.dtype == np.int32 and got_f.flags.c_contiguous
