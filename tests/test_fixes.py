@@ -91,6 +91,26 @@ def test_face_normals_and_pillar_lengths_by_hand():
                                [1.0, np.sqrt(5.0), 1.0], rtol=1e-15)
 
 
+def test_a_corner_exactly_at_the_margin_is_improper():
+    """Sines placed exactly: pillars (3, 0, 4) under the unit triangle give every corner
+    (the middle layer's too) 4 / 5; the pillars (4, -4, 6), (2, 4, 4), (0, 0, 4) under the
+    triangle twice its size give the middle layer's corner b 10 / 27 (its normal
+    (-4, -1, 8) is 9 long, its pillar (1, 2, 2) 3 long, their dot 10) and every other
+    corner more than 0.43. A corner at the margin is improper, a hair above it is not."""
+    fx = core.fixes
+    inner = TRIANGLE - [3.0, 0.0, 4.0]
+    assert (fx.relative_jacobians(TRIANGLE, inner, ONE) == 0.8).all()
+    assert fx._improper(TRIANGLE, inner, ONE, margin=0.8).all()
+    assert not fx._improper(TRIANGLE, inner, ONE, margin=0.7999).any()
+    outer = 2.0 * TRIANGLE
+    inner = outer - [[4.0, -4.0, 6.0], [2.0, 4.0, 4.0], [0.0, 0.0, 4.0]]
+    assert fx.relative_jacobians(outer, inner, ONE).min() > 0.43
+    mid = fx.relative_jacobians(outer, outer + 0.5 * (inner - outer), ONE)
+    assert mid[0, 4] == 10 / 27 and np.delete(mid, 4).min() > 0.43
+    assert fx._improper(outer, inner, ONE, margin=10 / 27).all()
+    assert not fx._improper(outer, inner, ONE, margin=0.37).any()
+
+
 def test_a_prism_whose_mid_layer_inverts_is_improper():
     """The inner triangle the face's scaled by -3 along x and -0.2 along y: both triangles
     face +z, every corner proper, yet the triangle half way down the pillars is the face's
@@ -117,7 +137,9 @@ def test_scaling_stops_where_the_inner_corner_reaches_the_margin():
     best = 1 - (m * np.sqrt(1 - m * m) - m * m) / (1 - 2 * m * m)
     assert hand_sines(best)[3] == pytest.approx(m, rel=1e-9)
     fix = fx.fix_by_scaling(TRIANGLE, TRIANGLE - PILLARS, ONE)
-    assert 0 < best - fix.scale < 1e-9  # 30 halvings of [0.95, 1]: 5e-11
+    # 30 halvings of [0.95, 1] leave an interval of 0.05 / 2^30 = 4.66e-11; the one they
+    # end in has its lower end (the factor kept) 8.71e-12 below the best
+    assert 8.6e-12 < best - fix.scale < 8.8e-12
     assert (fix.before, fix.after, fix.unfixable) == (1, 0, 0)
     lengths = np.linalg.norm(PILLARS, axis=1)
     assert fix.mean_before == pytest.approx(lengths.mean(), rel=1e-12)
@@ -191,6 +213,11 @@ def test_pillars_between_turn_along_the_great_circle_at_a_linear_length():
     out = fx._pillars_between(outer, q, 3.0 * q, np.array([0.5, 1.0, 0.25]))
     np.testing.assert_allclose(out[:, 2], [-2.0, -3.0, -1.5], atol=1e-15)
     np.testing.assert_allclose(out[:, :2], 0.0, atol=1e-15)
+    # pillars 4e-7 rad apart (nearly parallel: linear weights): half way turns by 2e-7
+    tilt = np.array([[-np.sin(4e-7), 0.0, -np.cos(4e-7)]] * 3)
+    out = fx._pillars_between(outer, q, tilt, np.array([0.5, 0.25, 1.0]))
+    np.testing.assert_allclose(out, [[-np.sin(a), 0.0, -np.cos(a)] for a in (2e-7, 1e-7, 4e-7)],
+                               rtol=0, atol=1e-13)
 
 
 def test_move_toward_halves_its_steps_until_the_prism_stays_proper():
@@ -382,6 +409,26 @@ def test_the_last_resort_shortens_by_10_percent_at_a_time(monkeypatch):
         assert fix.mean_after == pytest.approx(factor * lengths.mean(), rel=1e-12)
         assert fix.unfixable == 0
     assert fix.summary.endswith("; 3 pillars shortened as a last resort, by 0% on average")
+    # pillars 1.15 long (s = 1.15): 0.9 of them (1.035) is improper still, 0.81 (0.9315)
+    # is not: two steps; down to 0.85 at most: 0.9 then 0.85 (0.9775); down to 0.95 at
+    # most: one step of 0.95 (ceil(log 0.95 / log 0.9) = 1), improper still
+    for shortest, factor, after in ((None, 0.81, 0), (0.85, 0.85, 0), (0.95, 0.95, 1)):
+        kw = {} if shortest is None else {"shortest": shortest}
+        fix = fx.fix_locally(TRIANGLE, TRIANGLE - 1.15 * PILLARS, ONE, **kw)
+        np.testing.assert_allclose(fix.inner, TRIANGLE - 1.15 * factor * PILLARS, rtol=0,
+                                   atol=1e-12)
+        assert (fix.before, fix.after, fix.shortened) == (1, after, 3)
+        assert fix.shortened_by == pytest.approx(1 - factor, rel=1e-9)
+    # a's pillar in the face's plane, or 1e-4 (below MARGIN) in front of it: no length
+    # makes its outer corner proper, so it is turned to the face's normal, 0.9 long
+    for tilt in (0.0, 1e-4):
+        flat = PILLARS.copy()
+        flat[0] = [1.0, 0.0, tilt]
+        fix = fx.fix_locally(TRIANGLE, TRIANGLE - flat, ONE)
+        want = 0.9 * PILLARS
+        want[0] *= np.hypot(1.0, tilt)
+        np.testing.assert_allclose(fix.inner, TRIANGLE - want, rtol=0, atol=1e-12)
+        assert (fix.before, fix.after, fix.shortened) == (int(tilt == 0.0), 0, 3)
 
 
 def test_turning_stops_growing_when_smoothing_helps_no_more(monkeypatch):
@@ -481,6 +528,27 @@ def test_relaxing_on_the_wall_slides_a_crossed_inner_point_back():
     np.testing.assert_array_equal(still, inner)
     fix = fx.fix_locally(verts, inner, tris, wall, on_wall=~on)
     assert fix.after == 0 and fix.turned == 4 and fix.off_wall == 0
+
+
+@pytest.mark.bpy
+def test_relaxing_slides_a_boundary_inner_point_along_the_boundary():
+    """The small patch's crossed inner point on its boundary (the row y = -6 mm), 4 mm
+    along it: it slides back along the boundary, whose inner points keep their y."""
+    fx = core.fixes
+    verts, tris = flat_face(n=7, half=0.006)
+    inner = verts - [0.0, 0.0, 0.005]
+    k = 3 * 7  # x = 0, y = -6 mm
+    inner[k, 0] += 0.004
+    topo = core.prisms.topology(tris, len(verts))
+    length = np.linalg.norm(verts - inner, axis=1)
+    on = np.ones(len(verts), bool)
+    assert fx._improper(verts, inner, tris).any()
+    q = fx.relax_on_wall(verts, inner, tris, topo, wall_of(*plane_wall(z=0.005)), on, length)
+    assert not fx._improper(verts, q, tris).any()
+    assert abs(q[k, 0]) < 0.001
+    row = np.isclose(verts[:, 1], -0.006)
+    np.testing.assert_allclose(q[row, 1], -0.006, atol=1e-7)
+    np.testing.assert_allclose(q[:, 2], 0.005, atol=1e-6)
 
 
 @pytest.mark.bpy

@@ -550,8 +550,9 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         target = np.maximum(now * 0.9, shortest * length[shrink])
         pillar = np.zeros((n, 3))
         pillar[shrink] = (outer[shrink] - q[shrink]) / np.maximum(now, 1e-300)[:, None]
-        # Only pillars behind a face triangle: turning the others spoils their neighbours.
-        behind = shrink & (fan_fronts(outer, tris, pillar, -np.inf, only=shrink)[0] < 0)
+        # Only pillars behind a face triangle, or within MARGIN of its plane (no length
+        # makes that corner proper): turning the others spoils their neighbours.
+        behind = shrink & (fan_fronts(outer, tris, pillar, -np.inf, only=shrink)[0] <= MARGIN)
         pillar[behind] = frontal[behind]
         q[shrink] = outer[shrink] - pillar[shrink] * target[:, None]
         bad = _improper(outer, q, triangles) & fixable
