@@ -269,6 +269,98 @@ def test_body_blocks_are_solid_with_half_their_voxels():
         np.testing.assert_array_equal(coarse, want, err_msg=str(above))
 
 
+def _frames_case(top_empty=False):
+    """A head on a neck (rows and columns 8-11, every slice) between two frames (columns
+    0-1 and 18-19, the same rows) that join it only in the bottom slice, through bars
+    (columns 2-7 and 12-17). Slice 0 is the top (or slice 1, under an empty one)."""
+    solid = np.zeros((6 + top_empty, 20, 20), bool)
+    s = solid[int(top_empty):]
+    s[:, 8:12, 8:12] = True
+    s[:, 8:12, 0:2] = s[:, 8:12, 18:20] = True
+    s[5, 8:12, 2:8] = s[5, 8:12, 12:18] = True
+    return solid
+
+
+def test_the_head_and_what_hangs_from_it_by_hand():
+    """Down from the top piece within HEAD_SEARCH_MM of the body's axis (columns 9, rows 9:
+    the frames are 9 blocks away), slice by slice what touches the slice above: the
+    head, then the whole bottom slice; what hangs off that within HANG_MM (reach 2 blocks
+    of 10 mm, 1 of 50 mm) comes back: the frames' two (one) slices above the bars."""
+    s = core.surfaces
+    for block_mm, reach in ((10.0, 2), (50.0, 1)):
+        solid = _frames_case()
+        want = np.zeros_like(solid)
+        want[:, 8:12, 8:12] = True
+        want[5] = solid[5]
+        want[5 - reach:5] |= solid[5 - reach:5] & ~want[5 - reach:5]
+        got = s._hung_from_the_head(solid, True, block_mm)
+        np.testing.assert_array_equal(got, want, err_msg=str(block_mm))
+        # the top last: the same, upside down
+        np.testing.assert_array_equal(s._hung_from_the_head(solid[::-1].copy(), False,
+                                                            block_mm), want[::-1])
+    # an empty slice on top is passed over
+    solid = _frames_case(top_empty=True)
+    got = s._hung_from_the_head(solid, True, 10.0)
+    assert not got[0].any() and not got[1:4, :, :2].any() and got[4:, 8:12, :2].all()
+    # a head that stops: what lies below the gap is not the head's, though it touches
+    # the slice above the gap's column
+    solid = np.zeros((6, 12, 12), bool)
+    solid[0:3, 4:8, 4:8] = True
+    solid[4:6, 4:8, 4:8] = True  # a smaller piece below an empty slice
+    got = s._hung_from_the_head(solid, True, 10.0)
+    np.testing.assert_array_equal(got, solid & (np.arange(6) < 3)[:, None, None])
+    # no piece near the axis (a ring 8 to 10 blocks out): the largest piece will do
+    rows, cols = np.indices((30, 30))
+    ring = np.abs(np.hypot(rows - 14.5, cols - 14.5) - 9.0) < 1.0
+    solid = np.repeat(ring[None], 4, axis=0)
+    np.testing.assert_array_equal(s._hung_from_the_head(solid, True, 10.0), solid)
+
+
+def test_pieces_go_below_their_share_of_the_largest():
+    """Not outer only: a piece stays with min_fraction of the largest's triangles or more
+    (96 of 768 at 1/8 exactly), and 64 at least."""
+    from shapes import grid
+
+    s = core.surfaces
+    pieces = []
+    for nx, ny, x0 in ((25, 17, 0.0), (9, 7, 100.0)):  # 768 and 96 triangles
+        x, y, t = grid(nx, ny, x0, x0 + 10.0, 0.0, 10.0)
+        pieces.append((np.stack([x, y, np.zeros_like(x)], 1), t))
+    (va, fa), (vb, fb) = pieces
+    v, f = np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)])
+    assert (len(fa), len(fb)) == (768, 96)
+    for fraction, removed in ((0.125, 0), (0.1328125, 1)):  # 96 and 102 of 768
+        kv, kf, n, n_faces = s._remove_small_pieces(v, f, False, fraction)
+        assert (n, n_faces, len(kf)) == (removed, 96 * removed, 768 + 96 * (1 - removed))
+        assert len(kv) == len(va) + len(vb) * (1 - removed)
+        np.testing.assert_array_equal(kv[kf[:768]], va[fa])
+
+
+def test_the_body_starts_at_the_top_of_the_head_either_way_up():
+    """The frames' case as a scan (blocks of 2 x 2 x 2 voxels of 5 mm, rows front to back
+    made 120 mm deep): the top is the first slice when slices run down (world z falling),
+    the last when they run up. The frames' top slices are not the body's, nor their
+    one block of margin; the bars' slice is."""
+    s = core.surfaces
+    blocks = np.zeros((6, 20, 20), bool)
+    frames = _frames_case()
+    blocks[:, 4:16] = frames[:, 8:9]  # every row as row 8
+    hu = np.where(blocks.repeat(2, 0).repeat(2, 1).repeat(2, 2), 0, -1000).astype(np.int16)
+    for down in (True, False):
+        affine = np.zeros((4, 4))
+        affine[0, 2], affine[1, 1], affine[2, 0], affine[3, 3] = 0.005, 0.005, 0.005, 1.0
+        if down:
+            affine[2, 0] = -0.005
+        vol = core.volume.Volume(hu if down else hu[::-1].copy(), affine, "frames")
+        coarse = s.body_region(vol, -300.0).coarse
+        if not down:
+            coarse = coarse[::-1]
+        assert coarse.shape == (6, 20, 20)
+        assert not coarse[:2, :, :2].any() and not coarse[:2, :, 18:].any(), down
+        assert coarse[5, 4:16].all() and coarse[:, 4:16, 8:12].all()
+        assert coarse[2:, 4:16, :2].all()  # reach 2 blocks, and a block of margin
+
+
 def test_accuracy_against_analytic_surfaces(phantom, phantom_import):
     """Decimated to 50k triangles, both surfaces stay near the truth (measured: bone 0.177 /
     0.292 mm, skin 0.180 / 0.303 mm, median / 95th percentile)."""
