@@ -427,6 +427,88 @@ def test_slab_seams_are_welded_into_a_closed_surface():
     assert ncomp == 1 and vols[0] > 0
 
 
+def test_balls_slabs_apart_come_out_closed_and_whole():
+    """Two balls (radii 5 and 4 voxels of 1 mm) with an empty slab between: each is
+    marching cubes' own chunk, the chunks are merged into one mesh of two closed pieces."""
+    s = core.surfaces
+    n = 3 * s.SLAB_SLICES
+    z, y, x = np.mgrid[:n, :16, :16].astype(np.float32)
+    hu = np.full((n, 16, 16), -1000, np.int16)
+    for centre, radius in ((7.0, 5), (n - 8.0, 4)):
+        hu[np.sqrt((z - centre) ** 2 + (y - 7.5) ** 2 + (x - 7.5) ** 2) < radius] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "balls")
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "balls", outer_only=False,
+                                           target_faces=0))
+    assert edges_shared_twice(surf.faces)
+    vols, pieces = enclosed_volume(surf)
+    assert pieces == 2
+    np.testing.assert_allclose(vols * 1e9, 4 / 3 * np.pi * np.array([5, 4]) ** 3, rtol=0.15)
+    z = surf.vertices[:, 2] * 1000
+    assert 2.4 < z.min() < 2.6 and n - 4.6 < z.max() < n - 4.4  # voxels 3 and n - 5 inside
+
+
+def test_a_slab_wholly_above_the_threshold_at_the_scan_edge_makes_nothing():
+    """Bone filling slices 0-20 of the scan: the first slab (0-16) has no crossing and is
+    passed over; the second makes the one plane at slice 20.5, 8 x 8 vertices."""
+    s = core.surfaces
+    hu = np.full((40, 8, 8), -1000, np.int16)
+    hu[:21] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "slab")
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "slab", outer_only=False,
+                                           target_faces=0))
+    assert (len(surf.vertices), len(surf.faces)) == (64, 98)
+    np.testing.assert_allclose(surf.vertices[:, 2], 0.0205, rtol=1e-6)
+
+
+def test_chunks_are_decimated_only_below_four_fifths():
+    """A 5 x 5 x 10 box crosses 2 (25 + 50 + 50) = 250 voxel edges: an estimate of 500
+    triangles. Chunks keep INTERMEDIATE_FACTOR x the target's share of them: at a target
+    of 100 exactly 0.8, kept whole; at 99, 0.792, decimated before the last pass."""
+    s = core.surfaces
+    hu = np.full((16, 11, 11), -1000, np.int16)
+    hu[3:13, 3:8, 3:8] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "box")
+    assert s._region(hu, 0.0, None).estimated_faces == 500
+    for target, whole in ((100, True), (99, False)):
+        seen = []
+        surf = core.progress.run(s.iso_surface(vol, 0.0, "box", outer_only=False,
+                                               target_faces=target), seen.append)
+        raw = surf.stats["marching_cubes_triangles"]
+        going = [p.message for p in seen if p.message.startswith("box: decimating")]
+        assert len(going) == 1 and going[0].endswith(f" to {target} triangles")
+        count = int(going[0].split()[2].replace(",", ""))
+        if whole:
+            assert count == raw
+        else:
+            assert abs(count - 0.792 * raw) < 0.02 * raw
+
+
+def test_a_plate_one_voxel_thick_on_the_scan_edge_is_taken():
+    """Bone in row 0 only (slices 2-17, columns 1-6), or column 0 only: its crop is two
+    rows (columns), the row and its margin, enough for marching cubes: the plate's face
+    half a voxel in."""
+    s = core.surfaces
+    for axis in (1, 2):
+        hu = np.full((20, 8, 8), -1000, np.int16)
+        if axis == 1:
+            hu[2:18, 0, 1:7] = 1000
+        else:
+            hu[2:18, 1:7, 0] = 1000
+        vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]],
+                                 "plate")
+        surf = core.progress.run(s.iso_surface(vol, 0.0, "plate", outer_only=False,
+                                               target_faces=0))
+        assert len(surf.faces) > 64
+        world = 1 if axis == 1 else 0  # rows run along world y, columns along x
+        assert surf.vertices[:, world].max() == pytest.approx(0.0005, abs=1e-7)
+    # a scan one column wide has no cube to march through: no surface, said so
+    hu = np.full((20, 8, 1), -1000, np.int16)
+    hu[2:18, 2:6] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "strip")
+    with pytest.raises(core.errors.FaceTissueError, match="no plate surface at 0 HU$"):
+        core.progress.run(s.iso_surface(vol, 0.0, "plate", outer_only=False, target_faces=0))
+
+
 def test_either_handed_voxel_frame_gives_outward_normals(phantom_import):
     """The phantom's (slice, row, column) frame is left-handed; headsq's slices run inferior,
     which makes it right-handed. Normals point out of both."""
