@@ -109,6 +109,13 @@ def test_a_corner_exactly_at_the_margin_is_improper():
     assert mid[0, 4] == 10 / 27 and np.delete(mid, 4).min() > 0.43
     assert fx._improper(outer, inner, ONE, margin=10 / 27).all()
     assert not fx._improper(outer, inner, ONE, margin=0.37).any()
+    # pillars (-4, -2, 4), (-4, -4, 2), (0, 0, 2): the outer corner b alone at 8 / 24
+    inner = outer - [[-4.0, -2.0, 4.0], [-4.0, -4.0, 2.0], [0.0, 0.0, 2.0]]
+    j = fx.relative_jacobians(outer, inner, ONE)
+    mid = fx.relative_jacobians(outer, outer + 0.5 * (inner - outer), ONE)
+    assert j[0, 1] == 1 / 3 and np.delete(j, 1).min() > 0.44 and mid[0, 3:].min() > 0.7
+    assert fx._improper(outer, inner, ONE, margin=1 / 3).all()
+    assert not fx._improper(outer, inner, ONE, margin=0.333).any()
 
 
 def test_a_prism_whose_mid_layer_inverts_is_improper():
@@ -208,6 +215,11 @@ def test_pillars_between_turn_along_the_great_circle_at_a_linear_length():
                                    length * np.array([np.sin(angle), 0, np.cos(angle)]),
                                    atol=1e-15)
     np.testing.assert_array_equal(out[2], q[2])
+    # 60 degrees apart, a third of the way: 20 degrees (sin((1 - t) a) is not sin((1 + t) a))
+    goal60 = -np.array([[np.sin(np.pi / 3), 0.0, np.cos(np.pi / 3)]] * 3)
+    out = fx._pillars_between(outer, q, goal60, np.full(3, 1 / 3))
+    np.testing.assert_allclose(out, [[-np.sin(np.pi / 9), 0.0, -np.cos(np.pi / 9)]] * 3,
+                               rtol=0, atol=1e-15)
     np.testing.assert_array_equal(fx._pillars_between(outer, q, goal, np.zeros(3)), q)
     # parallel pillars: the length alone moves
     out = fx._pillars_between(outer, q, 3.0 * q, np.array([0.5, 1.0, 0.25]))
