@@ -191,6 +191,19 @@ def test_a_face_triangle_without_area_is_unfixable_and_left_out():
     np.testing.assert_array_equal(local.inner, inner)
 
 
+def test_a_proper_mesh_is_left_as_it_is_and_reports_nothing_done():
+    """Every prism proper: the inner points as they were, and every figure of the fix at
+    nothing (no factor, no pillar turned, off the wall or shortened)."""
+    fx = core.fixes
+    for fix in (fx.fix_locally(TRIANGLE, TRIANGLE - 0.5 * PILLARS, ONE),
+                fx.fix_by_scaling(TRIANGLE, TRIANGLE - 0.5 * PILLARS, ONE)):
+        np.testing.assert_array_equal(fix.inner, TRIANGLE - 0.5 * PILLARS)
+        assert (fix.before, fix.after, fix.scale, fix.unfixable, fix.turned) == (0, 0, 1.0, 0, 0)
+        assert (fix.off_wall, fix.off_wall_median, fix.off_wall_max) == (0, 0.0, 0.0)
+        assert (fix.shortened, fix.shortened_by) == (0, 0.0)
+        assert fix.mean_after == fix.mean_before == pytest.approx(0.5 * (2 + np.sqrt(5)) / 3)
+
+
 def test_summary_names_every_part_of_the_fix():
     fx = core.fixes
     fix = fx.Fix(np.zeros((1, 3)), 12, 0, 0.0102, 0.0101, turned=7, off_wall=3,
