@@ -1,5 +1,7 @@
 """Iso-surfaces against the phantom's analytic truth, and the mesh properties later steps need."""
 
+import time
+
 import numpy as np
 import pytest
 from conftest import SIEMENS_DICOM, core
@@ -170,9 +172,15 @@ def test_a_ball_either_handed_is_outward_and_decimated_to_its_target():
         assert n == 1 and vols[0] * 1e9 == pytest.approx(4 / 3 * np.pi * 8 ** 3, rel=0.05)
         assert edges_shared_twice(ball.faces) and ball.threshold == 0.0
         assert ball.stats["marching_cubes_triangles"] == len(ball.faces)
+    start = time.perf_counter()
     small = core.progress.run(s.iso_surface(_ball_volume(right), 0.0, "ball", outer_only=True,
                                             target_faces=300))
+    took = time.perf_counter() - start
     assert len(small.faces) == pytest.approx(300, rel=0.05)
+    # the three stages' seconds (the chunks' decimation counted with decimation) are each
+    # some of the time it took, and add up to no more
+    seconds = [small.stats[f"seconds_{k}"] for k in ("iso_surface", "cleanup", "decimation")]
+    assert min(seconds) >= 0 and sum(seconds) <= took
     assert small.stats["marching_cubes_triangles"] > 3 * len(small.faces)
     assert enclosed_volume(small)[0][0] > 0
     with pytest.raises(err, match="values are -1000 to 1000 HU, so nothing is above"):
@@ -458,6 +466,12 @@ def test_a_slab_wholly_above_the_threshold_at_the_scan_edge_makes_nothing():
                                            target_faces=0))
     assert (len(surf.vertices), len(surf.faces)) == (64, 98)
     np.testing.assert_allclose(surf.vertices[:, 2], 0.0205, rtol=1e-6)
+    # a target of all 98 triangles: nothing to decimate, and the progress says so
+    seen = []
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "slab", outer_only=False,
+                                           target_faces=98), seen.append)
+    assert len(surf.faces) == 98 and not any("decimating" in p.message for p in seen)
+    assert [p.message for p in seen].count("slab: 98 triangles") == 2  # then, and at the end
 
 
 def test_chunks_are_decimated_only_below_four_fifths():
