@@ -77,10 +77,12 @@ def test_enclosed_air_is_filled_within_a_slice():
     f[0, 3, 3] = 100.0  # at the threshold's level: air (<=)
     f[1, 0, 3] = -800.0  # air on the slice's edge: outside
     f[1, 6, 6] = -800.0
+    f[0, 6, 3] = f[0, 3, 6] = f[0, 3, 0] = -800.0  # on the last row, last column, first
     n = s._fill_enclosed_air(f, 100.0, s._Buffers())
     assert n == 18
     assert (f[:, 2:5, 2:5] == 101.0).all()
     assert f[1, 0, 3] == -800.0 and f[1, 6, 6] == -800.0
+    assert f[0, 6, 3] == f[0, 3, 6] == f[0, 3, 0] == -800.0
     none = np.full((1, 4, 4), 500.0, np.float32)
     assert s._fill_enclosed_air(none, 100.0, s._Buffers()) == 0
 
