@@ -1,5 +1,7 @@
 """Iso-surfaces against the phantom's analytic truth, and the mesh properties later steps need."""
 
+import time
+
 import numpy as np
 import pytest
 from conftest import SIEMENS_DICOM, core
@@ -75,10 +77,12 @@ def test_enclosed_air_is_filled_within_a_slice():
     f[0, 3, 3] = 100.0  # at the threshold's level: air (<=)
     f[1, 0, 3] = -800.0  # air on the slice's edge: outside
     f[1, 6, 6] = -800.0
+    f[0, 6, 3] = f[0, 3, 6] = f[0, 3, 0] = -800.0  # on the last row, last column, first
     n = s._fill_enclosed_air(f, 100.0, s._Buffers())
     assert n == 18
     assert (f[:, 2:5, 2:5] == 101.0).all()
     assert f[1, 0, 3] == -800.0 and f[1, 6, 6] == -800.0
+    assert f[0, 6, 3] == f[0, 3, 6] == f[0, 3, 0] == -800.0
     none = np.full((1, 4, 4), 500.0, np.float32)
     assert s._fill_enclosed_air(none, 100.0, s._Buffers()) == 0
 
@@ -170,9 +174,15 @@ def test_a_ball_either_handed_is_outward_and_decimated_to_its_target():
         assert n == 1 and vols[0] * 1e9 == pytest.approx(4 / 3 * np.pi * 8 ** 3, rel=0.05)
         assert edges_shared_twice(ball.faces) and ball.threshold == 0.0
         assert ball.stats["marching_cubes_triangles"] == len(ball.faces)
+    start = time.perf_counter()
     small = core.progress.run(s.iso_surface(_ball_volume(right), 0.0, "ball", outer_only=True,
                                             target_faces=300))
+    took = time.perf_counter() - start
     assert len(small.faces) == pytest.approx(300, rel=0.05)
+    # the three stages' seconds (the chunks' decimation counted with decimation) are each
+    # some of the time it took, and add up to no more
+    seconds = [small.stats[f"seconds_{k}"] for k in ("iso_surface", "cleanup", "decimation")]
+    assert min(seconds) >= 0 and sum(seconds) <= took
     assert small.stats["marching_cubes_triangles"] > 3 * len(small.faces)
     assert enclosed_volume(small)[0][0] > 0
     with pytest.raises(err, match="values are -1000 to 1000 HU, so nothing is above"):
@@ -269,6 +279,98 @@ def test_body_blocks_are_solid_with_half_their_voxels():
         np.testing.assert_array_equal(coarse, want, err_msg=str(above))
 
 
+def _frames_case(top_empty=False):
+    """A head on a neck (rows and columns 8-11, every slice) between two frames (columns
+    0-1 and 18-19, the same rows) that join it only in the bottom slice, through bars
+    (columns 2-7 and 12-17). Slice 0 is the top (or slice 1, under an empty one)."""
+    solid = np.zeros((6 + top_empty, 20, 20), bool)
+    s = solid[int(top_empty):]
+    s[:, 8:12, 8:12] = True
+    s[:, 8:12, 0:2] = s[:, 8:12, 18:20] = True
+    s[5, 8:12, 2:8] = s[5, 8:12, 12:18] = True
+    return solid
+
+
+def test_the_head_and_what_hangs_from_it_by_hand():
+    """Down from the top piece within HEAD_SEARCH_MM of the body's axis (columns 9, rows 9:
+    the frames are 9 blocks away), slice by slice what touches the slice above: the
+    head, then the whole bottom slice; what hangs off that within HANG_MM (reach 2 blocks
+    of 10 mm, 1 of 50 mm) comes back: the frames' two (one) slices above the bars."""
+    s = core.surfaces
+    for block_mm, reach in ((10.0, 2), (50.0, 1)):
+        solid = _frames_case()
+        want = np.zeros_like(solid)
+        want[:, 8:12, 8:12] = True
+        want[5] = solid[5]
+        want[5 - reach:5] |= solid[5 - reach:5] & ~want[5 - reach:5]
+        got = s._hung_from_the_head(solid, True, block_mm)
+        np.testing.assert_array_equal(got, want, err_msg=str(block_mm))
+        # the top last: the same, upside down
+        np.testing.assert_array_equal(s._hung_from_the_head(solid[::-1].copy(), False,
+                                                            block_mm), want[::-1])
+    # an empty slice on top is passed over
+    solid = _frames_case(top_empty=True)
+    got = s._hung_from_the_head(solid, True, 10.0)
+    assert not got[0].any() and not got[1:4, :, :2].any() and got[4:, 8:12, :2].all()
+    # a head that stops: what lies below the gap is not the head's, though it touches
+    # the slice above the gap's column
+    solid = np.zeros((6, 12, 12), bool)
+    solid[0:3, 4:8, 4:8] = True
+    solid[4:6, 4:8, 4:8] = True  # a smaller piece below an empty slice
+    got = s._hung_from_the_head(solid, True, 10.0)
+    np.testing.assert_array_equal(got, solid & (np.arange(6) < 3)[:, None, None])
+    # no piece near the axis (a ring 8 to 10 blocks out): the largest piece will do
+    rows, cols = np.indices((30, 30))
+    ring = np.abs(np.hypot(rows - 14.5, cols - 14.5) - 9.0) < 1.0
+    solid = np.repeat(ring[None], 4, axis=0)
+    np.testing.assert_array_equal(s._hung_from_the_head(solid, True, 10.0), solid)
+
+
+def test_pieces_go_below_their_share_of_the_largest():
+    """Not outer only: a piece stays with min_fraction of the largest's triangles or more
+    (96 of 768 at 1/8 exactly), and 64 at least."""
+    from shapes import grid
+
+    s = core.surfaces
+    pieces = []
+    for nx, ny, x0 in ((25, 17, 0.0), (9, 7, 100.0)):  # 768 and 96 triangles
+        x, y, t = grid(nx, ny, x0, x0 + 10.0, 0.0, 10.0)
+        pieces.append((np.stack([x, y, np.zeros_like(x)], 1), t))
+    (va, fa), (vb, fb) = pieces
+    v, f = np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)])
+    assert (len(fa), len(fb)) == (768, 96)
+    for fraction, removed in ((0.125, 0), (0.1328125, 1)):  # 96 and 102 of 768
+        kv, kf, n, n_faces = s._remove_small_pieces(v, f, False, fraction)
+        assert (n, n_faces, len(kf)) == (removed, 96 * removed, 768 + 96 * (1 - removed))
+        assert len(kv) == len(va) + len(vb) * (1 - removed)
+        np.testing.assert_array_equal(kv[kf[:768]], va[fa])
+
+
+def test_the_body_starts_at_the_top_of_the_head_either_way_up():
+    """The frames' case as a scan (blocks of 2 x 2 x 2 voxels of 5 mm, rows front to back
+    made 120 mm deep): the top is the first slice when slices run down (world z falling),
+    the last when they run up. The frames' top slices are not the body's, nor their
+    one block of margin; the bars' slice is."""
+    s = core.surfaces
+    blocks = np.zeros((6, 20, 20), bool)
+    frames = _frames_case()
+    blocks[:, 4:16] = frames[:, 8:9]  # every row as row 8
+    hu = np.where(blocks.repeat(2, 0).repeat(2, 1).repeat(2, 2), 0, -1000).astype(np.int16)
+    for down in (True, False):
+        affine = np.zeros((4, 4))
+        affine[0, 2], affine[1, 1], affine[2, 0], affine[3, 3] = 0.005, 0.005, 0.005, 1.0
+        if down:
+            affine[2, 0] = -0.005
+        vol = core.volume.Volume(hu if down else hu[::-1].copy(), affine, "frames")
+        coarse = s.body_region(vol, -300.0).coarse
+        if not down:
+            coarse = coarse[::-1]
+        assert coarse.shape == (6, 20, 20)
+        assert not coarse[:2, :, :2].any() and not coarse[:2, :, 18:].any(), down
+        assert coarse[5, 4:16].all() and coarse[:, 4:16, 8:12].all()
+        assert coarse[2:, 4:16, :2].all()  # reach 2 blocks, and a block of margin
+
+
 def test_accuracy_against_analytic_surfaces(phantom, phantom_import):
     """Decimated to 50k triangles, both surfaces stay near the truth (measured: bone 0.177 /
     0.292 mm, skin 0.180 / 0.303 mm, median / 95th percentile)."""
@@ -333,6 +435,94 @@ def test_slab_seams_are_welded_into_a_closed_surface():
     assert v - f * 3 // 2 + f == 2  # Euler characteristic V - E + F
     vols, ncomp = enclosed_volume(s)
     assert ncomp == 1 and vols[0] > 0
+
+
+def test_balls_slabs_apart_come_out_closed_and_whole():
+    """Two balls (radii 5 and 4 voxels of 1 mm) with an empty slab between: each is
+    marching cubes' own chunk, the chunks are merged into one mesh of two closed pieces."""
+    s = core.surfaces
+    n = 3 * s.SLAB_SLICES
+    z, y, x = np.mgrid[:n, :16, :16].astype(np.float32)
+    hu = np.full((n, 16, 16), -1000, np.int16)
+    for centre, radius in ((7.0, 5), (n - 8.0, 4)):
+        hu[np.sqrt((z - centre) ** 2 + (y - 7.5) ** 2 + (x - 7.5) ** 2) < radius] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "balls")
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "balls", outer_only=False,
+                                           target_faces=0))
+    assert edges_shared_twice(surf.faces)
+    vols, pieces = enclosed_volume(surf)
+    assert pieces == 2
+    np.testing.assert_allclose(vols * 1e9, 4 / 3 * np.pi * np.array([5, 4]) ** 3, rtol=0.15)
+    z = surf.vertices[:, 2] * 1000
+    assert 2.4 < z.min() < 2.6 and n - 4.6 < z.max() < n - 4.4  # voxels 3 and n - 5 inside
+
+
+def test_a_slab_wholly_above_the_threshold_at_the_scan_edge_makes_nothing():
+    """Bone filling slices 0-20 of the scan: the first slab (0-16) has no crossing and is
+    passed over; the second makes the one plane at slice 20.5, 8 x 8 vertices."""
+    s = core.surfaces
+    hu = np.full((40, 8, 8), -1000, np.int16)
+    hu[:21] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "slab")
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "slab", outer_only=False,
+                                           target_faces=0))
+    assert (len(surf.vertices), len(surf.faces)) == (64, 98)
+    np.testing.assert_allclose(surf.vertices[:, 2], 0.0205, rtol=1e-6)
+    # a target of all 98 triangles: nothing to decimate, and the progress says so
+    seen = []
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "slab", outer_only=False,
+                                           target_faces=98), seen.append)
+    assert len(surf.faces) == 98 and not any("decimating" in p.message for p in seen)
+    assert [p.message for p in seen].count("slab: 98 triangles") == 2  # then, and at the end
+
+
+def test_chunks_are_decimated_only_below_four_fifths():
+    """A 5 x 5 x 10 box crosses 2 (25 + 50 + 50) = 250 voxel edges: an estimate of 500
+    triangles. Chunks keep INTERMEDIATE_FACTOR x the target's share of them: at a target
+    of 100 exactly 0.8, kept whole; at 99, 0.792, decimated before the last pass."""
+    s = core.surfaces
+    hu = np.full((16, 11, 11), -1000, np.int16)
+    hu[3:13, 3:8, 3:8] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "box")
+    assert s._region(hu, 0.0, None).estimated_faces == 500
+    for target, whole in ((100, True), (99, False)):
+        seen = []
+        surf = core.progress.run(s.iso_surface(vol, 0.0, "box", outer_only=False,
+                                               target_faces=target), seen.append)
+        raw = surf.stats["marching_cubes_triangles"]
+        going = [p.message for p in seen if p.message.startswith("box: decimating")]
+        assert len(going) == 1 and going[0].endswith(f" to {target} triangles")
+        count = int(going[0].split()[2].replace(",", ""))
+        if whole:
+            assert count == raw
+        else:
+            assert abs(count - 0.792 * raw) < 0.02 * raw
+
+
+def test_a_plate_one_voxel_thick_on_the_scan_edge_is_taken():
+    """Bone in row 0 only (slices 2-17, columns 1-6), or column 0 only: its crop is two
+    rows (columns), the row and its margin, enough for marching cubes: the plate's face
+    half a voxel in."""
+    s = core.surfaces
+    for axis in (1, 2):
+        hu = np.full((20, 8, 8), -1000, np.int16)
+        if axis == 1:
+            hu[2:18, 0, 1:7] = 1000
+        else:
+            hu[2:18, 1:7, 0] = 1000
+        vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]],
+                                 "plate")
+        surf = core.progress.run(s.iso_surface(vol, 0.0, "plate", outer_only=False,
+                                               target_faces=0))
+        assert len(surf.faces) > 64
+        world = 1 if axis == 1 else 0  # rows run along world y, columns along x
+        assert surf.vertices[:, world].max() == pytest.approx(0.0005, abs=1e-7)
+    # a scan one column wide has no cube to march through: no surface, said so
+    hu = np.full((20, 8, 1), -1000, np.int16)
+    hu[2:18, 2:6] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "strip")
+    with pytest.raises(core.errors.FaceTissueError, match="no plate surface at 0 HU$"):
+        core.progress.run(s.iso_surface(vol, 0.0, "plate", outer_only=False, target_faces=0))
 
 
 def test_either_handed_voxel_frame_gives_outward_normals(phantom_import):
