@@ -855,3 +855,116 @@ def test_the_similarity_part_of_a_mirror_turns_its_least_stretched_axis():
     scale = np.cbrt(1.4 * 1.2 * 1.0)
     np.testing.assert_allclose(s[:3, :3] / scale, q, atol=1e-12)
     np.testing.assert_allclose(s[:3, :3] @ b, m[:3, :3], atol=1e-12)
+
+
+# -- issue 18, more limits: each placed where the slip's answer differs ----------------------
+
+def test_pairs_nearer_than_1e_9_of_their_spread_share_a_point():
+    """Two of the pairs' points 1e-12 apart (spread 0.2): one point, refused; 1e-9 apart
+    (5 times the limit of 2e-10, a fifth of 1e-9 / 0.2): distinct, kept."""
+    reg = core.registration
+    p = np.array([[0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0], [0, 0, 0.05],
+                  [0, 0, 0.05]])
+    for gap, refused in ((1e-12, True), (1e-9, False)):
+        q = p.copy()
+        q[5, 0] += gap
+        if refused:
+            with pytest.raises(core.errors.FaceTissueError, match="pairs 5 and 6 share one"):
+                reg.fit_transform(q, q + 0.01, "RIGID")
+        else:
+            fit = reg.fit_transform(q, q + 0.01, "RIGID")
+            np.testing.assert_allclose(fit.matrix[:3, 3], 0.01, atol=1e-12)
+
+
+def test_four_pairs_are_enough_for_an_affine_fit():
+    reg = core.registration
+    p = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])
+    a = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]])
+    fit = reg.fit_transform(p, p @ a.T + [0.01, 0.02, 0.03], "AFFINE")
+    np.testing.assert_allclose(fit.matrix[:3, :3], a, atol=1e-12)
+    np.testing.assert_allclose(fit.matrix[:3, 3], [0.01, 0.02, 0.03], atol=1e-12)
+    # a similarity from 3 pairs (a right triangle, scaled by 2 and turned)
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix()
+    fit = reg.fit_transform(p[:3], 2.0 * p[:3] @ r.T, "SIMILARITY")
+    np.testing.assert_allclose(fit.matrix[:3, :3], 2.0 * r, atol=1e-12)
+
+
+def test_a_tiny_similarity_is_not_singular():
+    """A similarity scaling by 1e-7 (singular values all 1e-7): its own similarity part;
+    the limit is relative (1e-12 of the largest singular value): 2^-39 kept, 2^-40 not."""
+    from scipy.spatial.transform import Rotation
+
+    reg = core.registration
+    m = np.eye(4)
+    m[:3, :3] = 1e-7 * Rotation.from_rotvec([0.5, 0.1, -0.3]).as_matrix()
+    m[:3, 3] = (0.1, 0.2, 0.3)
+    s, b = reg.similarity_part(m)
+    np.testing.assert_allclose(s, m, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(b, np.eye(3), atol=1e-9)
+    reg.similarity_part(np.diag([1.0, 1.0, 2.0 ** -39, 1.0]))
+    with pytest.raises(core.errors.FaceTissueError, match="flattens"):
+        reg.similarity_part(np.diag([1.0, 1.0, 2.0 ** -40, 1.0]))
+
+
+def test_icp_ending_exactly_1_5_times_its_start_keeps_where_it_went():
+    """Matches off sideways (along the surface: no step, one round), 2^-10 at the start
+    and then exactly 1.5 (1.75) times that: 1.5 is not past the limit, 1.75 is."""
+    reg = core.registration
+    k = np.arange(8.0)
+    pts = np.stack([k % 4 / 16, k // 4 / 16, (k % 3) / 32], axis=1)  # binary-exact
+    normal = np.array([0.0, 0.0, 1.0])
+    for later, diverged in ((1.5, False), (1.75, True)):
+        calls = []
+
+        def sideways(p, calls=calls, later=later):
+            off = 2.0 ** -10 * (1.0 if not calls else later)
+            calls.append(1)
+            return p + [off, 0.0, 0.0], np.broadcast_to(normal, p.shape).copy()
+
+        r = reg.refine_icp(pts, np.eye(4), sideways, "RIGID", trim=0.0)
+        assert r.iterations == 1 and r.rms_before == 2.0 ** -10
+        assert r.rms_after == 2.0 ** -10 * (1.0 if diverged else later)
+        assert r.kept_fraction == 1.0
+
+
+def test_the_skins_front_is_below_its_tenth_percentile_not_at_it():
+    """101 skin points, y = 0..100: the 10th percentile is y = 10 exactly, the front the
+    ten points before it."""
+    reg = core.registration
+    k = np.arange(101.0)
+    skin = np.stack([np.where(k < 10, 1.0, 50.0), k, np.where(k < 10, 2.0, -40.0)], axis=1)
+    t = reg.centred_start(np.zeros((2, 3)), skin)
+    np.testing.assert_array_equal(t, [1.0, 0.0, 2.0])
+
+
+def test_candidate_poses_lay_the_scans_flattest_axis_on_the_skins_outward_normal_first():
+    """The first of each pose pair maps the scan's flattest principal axis (the sign SVD
+    gives it) onto the skin's outward normal: +z, and -z for a skin whose normals say so."""
+    from shapes import grid
+
+    reg = core.registration
+    x, y, _t = grid(11, 11, -0.05, 0.05, -0.05, 0.05)
+    skin = np.stack([x, y, np.zeros_like(x)], 1)
+    sx, sy, _t = grid(9, 9, -0.02, 0.02, -0.02, 0.015)
+    scan = apply(known_similarity() / [[1.37], [1.37], [1.37], [1]],
+                 np.stack([sx, sy, np.zeros_like(sx)], 1))
+    axis = np.linalg.svd(scan - scan.mean(axis=0))[2][2]
+    for up in (1.0, -1.0):
+        poses = reg.candidate_poses(scan, skin, np.tile([0, 0, up], (len(skin), 1)))
+        r = poses[:, :3, :3].reshape(-1, 2, 12, 3, 3)
+        np.testing.assert_allclose(r[:, 0] @ axis, np.broadcast_to([0, 0, up], r[:, 0, :, 0].shape),
+                                   atol=1e-12)
+        np.testing.assert_allclose(r[:, 1] @ axis, np.broadcast_to([0, 0, -up],
+                                                                   r[:, 1, :, 0].shape), atol=1e-12)
+
+
+def test_pairs_exactly_1e_9_of_the_spread_apart_share_a_point():
+    """The spread exactly 1 and two points exactly 1e-9 apart (sqrt(x^2) is x in floating
+    point): at the limit, so one point."""
+    reg = core.registration
+    p = np.array([[0.0, 0, 0], [1e-9, 0, 0], [1.0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5],
+                  [0.25, 0.75, 0.5]])
+    with pytest.raises(core.errors.FaceTissueError, match="pairs 1 and 2 share one face point"):
+        reg.fit_transform(p, p * 2.0, "SIMILARITY")
