@@ -613,3 +613,211 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
     rest, opened = (np.linalg.norm(x[13] - x[14]) / MM for x in (ms.positions, up))
     print(f"the lips part: gap {rest:.1f} -> {opened:.1f} mm under mouthUpperUp")
     assert rest == pytest.approx(5.8, abs=0.1) and opened == pytest.approx(12.4, abs=1.0)
+
+
+# -- issue 18: the solver's parts on tiny inputs with answers by hand --------------------------
+
+def test_conjugate_gradients_by_hand():
+    """On 2 x 2 systems: the exact preconditioner converges in one step (even to a zero
+    tolerance: a residual of exactly 0 counts); one iteration allowed stops at the limit;
+    the identity converges in two; negative curvature (exactly zero or below) goes on to the
+    trust region's edge, or gives the preconditioned residual when there is no room."""
+    pcg = core.simulation._pcg
+    a = np.diag([2.0, 4.0])
+    x, k, status = pcg(lambda v: a @ v, lambda r: r / [2.0, 4.0], np.array([2.0, 4.0]), 0.0, 5)
+    assert (k, status) == (1, "converged")
+    np.testing.assert_array_equal(x, [1.0, 1.0])
+    x, k, status = pcg(lambda v: a @ v, lambda r: r, np.array([2.0, 4.0]), 1e-12, 1)
+    assert (k, status) == (1, "limit")
+    np.testing.assert_allclose(x, 20 / 72 * np.array([2.0, 4.0]), rtol=1e-15)
+    spd = np.array([[3.0, 1.0], [1.0, 2.0]])
+    x, k, status = pcg(lambda v: spd @ v, lambda r: r, np.array([1.0, -1.0]), 1e-10, 5)
+    assert (k, status) == (2, "converged")
+    np.testing.assert_allclose(x, np.linalg.solve(spd, [1.0, -1.0]), rtol=1e-12)
+    flip = np.diag([1.0, -1.0])
+    x, k, status = pcg(lambda v: flip @ v, lambda r: r, np.array([1.0, 1.0]), 1e-10, 5, 0.5)
+    assert (k, status) == (1, "negative")  # p.Hp = 1 - 1 = 0 exactly
+    np.testing.assert_array_equal(x, [0.5, 0.5])
+    x, k, status = pcg(lambda v: flip @ v, lambda r: r, np.array([1.0, 0.5]), 1e-10, 5, 3.0)
+    # by hand: alpha 5/3, x (5/3, 5/6); then p (10/9, 20/9) of negative curvature: room
+    # 3 - 5/3 over 20/9 along it, to (7/3, 13/6)
+    assert (k, status) == (2, "negative")
+    np.testing.assert_allclose(x, [7 / 3, 13 / 6], rtol=1e-14)
+    x, k, status = pcg(lambda v: flip @ v, lambda r: 2 * r, np.array([1.0, 1.0]), 1e-10, 5, 0.0)
+    assert (k, status) == (1, "negative")
+    np.testing.assert_array_equal(x, [2.0, 2.0])  # no room: the preconditioned residual
+
+
+class _Quadratic:
+    """What the line search asks of a simulation, on one node: E = x^2 / 2 (first axis),
+    corner ratios the second axis; counts the energies it is asked for."""
+
+    def __init__(self):
+        self.free = np.array([0])
+        self.asked = []
+
+    def _ratios(self, x):
+        return x[:, 1:2].copy()
+
+    def energy(self, x, a, load, gradient, inertia):
+        self.asked.append(gradient)
+        e = 0.5 * float(x[0, 0] ** 2)
+        return (e, "gradient", "contact") if gradient else e
+
+
+def test_the_line_search_by_hand():
+    """Armijo's sufficient decrease (1e-4 of the slope), the fraction to the boundary (no
+    ratio below 1/4 of its own: exactly 1/4 is allowed), the trust region on the longest
+    move, no step along a direction of zero slope, 20 halvings at most."""
+    search = core.simulation.Simulation._line_search
+    fake = _Quadratic()
+    x = np.array([[1.0, 1.0, 0.0]])
+    gf = np.array([1.0, 0.0, 0.0])
+
+    def run(p, reach=10.0, start=x):
+        fake.asked.clear()
+        return search(fake, start, np.asarray(p, float), gf, 0.5 * start[0, 0] ** 2, None, None,
+                      None, reach)
+
+    # a full step to 3e-4 short of the mirror point: E falls 3e-4, more than 1e-4 x 2
+    t, step, there = run([-(2 - 3e-4), 0, 0])
+    assert t == 1.0 and there[1:] == ("gradient", "contact")
+    assert there[0] == pytest.approx(0.5 * (1 - 3e-4) ** 2, rel=1e-12)
+    np.testing.assert_array_equal(step, [[-(2 - 3e-4), 0, 0]])
+    # 1e-4 short: E falls 1e-4, less than 2e-4: halved once (and no gradient asked there)
+    t, step, there = run([-(2 - 1e-4), 0, 0])
+    assert t == 0.5 and there is None and fake.asked == [True, False]
+    # a step of 4 - 1e-3: at t = 1/2, E falls 5e-4 (more than 1e-4 x 1/2 x 4)
+    t, _step, _there = run([-(4 - 1e-3), 0, 0])
+    assert t == 0.5
+    # the ratio down to exactly 1/4 of its own: allowed
+    t, _step, there = run([-1.0, -0.75, 0])
+    assert t == 1.0 and there[0] == 0.0
+    t, _step, _there = run([-1.0, -0.875, 0])  # to 1/8: halved
+    assert t == 0.5
+    # the longest move capped to the reach: the step scaled, the slope with it
+    t, step, _there = run([-2.0, -1.0, 0], reach=0.5)
+    assert t == 1.0
+    np.testing.assert_array_equal(step, [[-0.5, -0.25, 0]])
+    # a direction of zero slope: no step
+    assert run([0.0, 0.0, -0.5])[0] == 0.0 and fake.asked == []
+    # never lower: 20 trials, then no step
+    t, step, there = run([-2.5e-7, 0, 0], start=np.array([[0.0, 1.0, 0.0]]))
+    assert (t, step, there) == (0.0, None, None)
+    assert fake.asked == [True] + [False] * 19
+
+
+def test_the_force_scale_by_hand():
+    ms = build(slab(5))
+    sim = core.simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(-0.0005))
+    assert sim._force_scale(np.array([0.7]), None) == pytest.approx(0.35, rel=1e-15)
+    load = np.zeros_like(ms.positions)
+    load[3, 1] = -2.0
+    assert sim._force_scale(np.array([0.7]), load) == 2.0
+    load[3, 1] = -0.25
+    assert sim._force_scale(np.array([0.7]), load) == pytest.approx(0.35, rel=1e-15)
+    assert sim._force_scale(np.array([0.0]), None) == 1e-12
+    bare = core.simulation.Simulation(ms)
+    assert bare._force_scale(np.zeros(0), None) == 1e-12
+    assert bare._force_scale(np.zeros(0), load) == 0.25
+
+
+def _sphere(radius, inward=False):
+    """The exo-surface as a sphere about the origin: its nearest points and normals (out,
+    or in as a mesh wound the other way gives them)."""
+    def nearest(points):
+        n = points / np.linalg.norm(points, axis=1, keepdims=True)
+        return radius * n, -n if inward else n
+    return nearest
+
+
+def test_the_skulls_quadric_on_a_sphere_by_hand():
+    """On a sphere of radius R the normals a probe s out and s aside see differ by
+    2 s t / rho (rho = sqrt((R + s)^2 + s^2)): the shape operator is (I - n n^T) / rho,
+    whichever way the surface's normals point; a node's distance is n.d + |d_t|^2 / (2 rho)
+    (d from its nearest point, d_t across n), its gradient n + d_t / rho. At rest, nodes
+    behind it keep their depth (allowed), the others none."""
+    ms = build(shell())
+    r, s = 0.075, 3e-3
+    rho = np.hypot(r + s, s)
+    free = np.flatnonzero(~ms.fixed)
+    x0 = ms.positions[free]
+    n = x0 / np.linalg.norm(x0, axis=1, keepdims=True)
+    for inward in (False, True):
+        sim = core.simulation.Simulation(ms, [], _sphere(r, inward))
+        np.testing.assert_allclose(sim.skull_normal, n, atol=1e-12)
+        want = (np.eye(3) - np.einsum("ki,kj->kij", n, n)) / rho
+        np.testing.assert_allclose(sim.skull_shape, want, atol=1e-9)
+        phi0 = np.linalg.norm(x0, axis=1) - r
+        assert (phi0 < 0).sum() > 10 and (phi0 > 0).sum() > 10
+        np.testing.assert_allclose(sim.allowed, np.minimum(phi0, 0.0), atol=1e-12)
+    x = ms.positions + np.random.default_rng(4).normal(size=ms.positions.shape) * 1e-3
+    d = x[free] - r * n
+    along = np.einsum("ij,ij->i", d, n)
+    across = d - along[:, None] * n
+    phi, grad = sim._distance(x)
+    np.testing.assert_allclose(phi, along + 0.5 * np.sum(across ** 2, axis=1) / rho,
+                               atol=1e-12)
+    np.testing.assert_allclose(grad, n + across / rho, atol=1e-9)
+
+
+def test_a_skull_facing_along_x_or_y_has_a_flat_quadric():
+    ms = build(slab(5))
+    for axis in (0, 1):
+        normal = np.eye(3)[axis]
+
+        def wall(points, axis=axis, normal=normal):
+            q = points.copy()
+            q[:, axis] = -0.1
+            return q, np.tile(normal, (len(points), 1))
+
+        sim = core.simulation.Simulation(ms, [], wall)
+        np.testing.assert_array_equal(sim.skull_normal, np.tile(normal, (len(sim.free), 1)))
+        np.testing.assert_array_equal(sim.skull_shape, 0.0)
+
+
+def test_the_curved_skulls_contact_and_the_tie_in_the_derivatives():
+    """The shell pressed 1 mm into a sphere everywhere (the depth allowed raised), the
+    upper lip's tie on six nodes: central differences of the energy against the gradient
+    and of the gradient against the Hessian-vector product; the tie's energy by hand; the
+    assembled Hessian at rest (lips, tie, flat contact: all exact there) is the operator."""
+    ms = build(shell(9))
+    sim = core.simulation.Simulation(ms, [], _sphere(0.075))
+    sim.allowed = sim.allowed + 1e-3
+    x = ms.positions + np.random.default_rng(6).normal(size=ms.positions.shape) * 2e-4 * \
+        ~ms.fixed[:, None]
+    a = np.zeros(0)
+    plain = sim.energy(x, a)
+    sim.tied, sim.tie_nodes = True, sim.free[[0, 5, 9, 20, 33, 40]]
+    sim.anchor = ms.positions + 1e-4
+    k_node = np.bincount(ms.springs.ravel(), np.repeat(ms.stiffness, 2), len(x))
+    off = x[sim.tie_nodes] - ms.positions[sim.tie_nodes] - 1e-4
+    tie = 0.5 * np.sum(10.0 * k_node[sim.tie_nodes][:, None] * off ** 2)
+    assert sim.energy(x, a) - plain == pytest.approx(tie, rel=1e-9)
+    e, g, contact = sim.energy(x, a, gradient=True)
+    assert contact is not None and len(contact[0]) > 50
+    for seed in (1, 2):
+        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-8 * ~ms.fixed[:, None]
+        numeric = (sim.energy(x + dx, a) - sim.energy(x - dx, a)) / 2
+        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
+        want = ((sim.energy(x + dx, a, gradient=True)[1]
+                 - sim.energy(x - dx, a, gradient=True)[1]) / 2)[sim.free].ravel()
+        hv = sim._operator(x, a, contact, None)(dx[sim.free].ravel())
+        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    # at rest on a plane, pressed 1 mm, with the lips' contact and the tie
+    flat = build(slab(5))
+    sim = core.simulation.Simulation(flat, [], plane_nearest(-0.0005))
+    sim.allowed = sim._distance(flat.positions)[0] + 1e-3
+    _lips(sim)
+    sim.tied, sim.tie_nodes = True, sim.free[[2, 7, 30]]
+    x0 = flat.positions
+    c0 = sim._skull(x0)
+    assert c0 is not None and len(c0[0]) == len(sim.free) and sim._lips(x0) is not None
+    v = np.random.default_rng(3).normal(size=sim.dofs)
+    exact = sim._operator(x0, np.zeros(0), c0, None)(v)
+    diag = flat.masses / 4e-6 + flat.damping / 2e-3
+    assembled = sim.hessian(x0, np.zeros(0), c0) @ v
+    np.testing.assert_allclose(assembled, exact, atol=1e-6 * np.abs(exact).max())
+    with_inertia = sim.hessian(x0, np.zeros(0), c0, diag) @ v
+    np.testing.assert_allclose(with_inertia - assembled, np.repeat(diag[sim.free], 3) * v,
+                               rtol=1e-9)
