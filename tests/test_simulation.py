@@ -821,3 +821,74 @@ def test_the_curved_skulls_contact_and_the_tie_in_the_derivatives():
     with_inertia = sim.hessian(x0, np.zeros(0), c0, diag) @ v
     np.testing.assert_allclose(with_inertia - assembled, np.repeat(diag[sim.free], 3) * v,
                                rtol=1e-9)
+
+
+def test_a_vertex_in_no_prism_moves_as_the_mean_of_its_neighbours():
+    """The middle vertex of a 5 x 5 slab with its six triangles left out (an opening): in no
+    prism, so fixed, and carried along: the harmonic interpolation over the face's own
+    triangles, for one vertex the mean of its neighbours' moves (a translation of all
+    carries it exactly)."""
+    model = slab(5)
+    t = np.asarray(model.triangles)
+    model.openings = (t == 12).any(axis=1)
+    ms = build(model)
+    sim = core.simulation.Simulation(ms)
+    np.testing.assert_array_equal(sim.loose, [12])
+    ring = np.setdiff1d(np.unique(t[(t == 12).any(axis=1)]), [12])
+    assert len(ring) == 6
+    x = ms.positions.copy()
+    moves = np.random.default_rng(2).normal(size=(6, 3)) * 1e-3
+    x[ring] += moves
+    x[[0, 4, 20]] += 5e-3  # farther vertices do not pull it
+    skin = sim.face(x)
+    np.testing.assert_allclose(skin[12], ms.positions[12] + moves.mean(axis=0), atol=1e-15)
+    np.testing.assert_array_equal(np.delete(skin, 12, axis=0), np.delete(x[:ms.n], 12, axis=0))
+    shifted = ms.positions + [1e-3, -2e-3, 3e-3]
+    np.testing.assert_allclose(sim.face(shifted), shifted[:ms.n], atol=1e-15)
+
+
+def test_following_a_bones_translation_translates_the_tissue():
+    """The linear response to every bone node moved by one translation is that
+    translation (a rigid move strains nothing); a target where the bone already is moves
+    nothing."""
+    ms = build(slab(5, bump=0.0005))
+    sim = core.simulation.Simulation(ms, [], plane_nearest(-0.0005))
+    a = np.zeros(0)
+    lu = sim.factorise(ms.positions, a)
+    target = ms.positions + [1e-3, -2e-3, 0.5e-3]
+    out = sim.follow(ms.positions, a, target, lu)
+    np.testing.assert_array_equal(out[ms.fixed], target[ms.fixed])
+    np.testing.assert_allclose(out, target, atol=1e-9)
+    same = sim.follow(ms.positions, a, ms.positions.copy(), lu)
+    np.testing.assert_array_equal(same, ms.positions)
+
+
+def test_a_steady_states_newton_path_as_measured():
+    """A 7 x 7 slab under a muscle at full pull: Newton with the rest factorisation alone
+    (made once, no other), full steps, conjugate gradients converging each time; the last
+    step under 0.1 um (the stall test ends it); a bake's
+    first step the same with its own factorisation (measured: 4 steps, 7 CG iterations; 3
+    and 4)."""
+    simulation = core.simulation
+    ms = build(slab(7, bump=0.0005))
+    sim = simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(-0.0005))
+    solve = simulation.steady_state(sim, {"test": 1.0})
+    print("steady:", solve.iterations, solve.linear_iterations, solve.factorisations,
+          [(f"{r:.2e}", t, k, c, s, reach) for r, t, k, c, s, reach in solve.history])
+    assert solve.converged and solve.stalled
+    assert (solve.iterations, solve.linear_iterations, solve.factorisations) == (4, 7, 1)
+    assert [h[1:] for h in solve.history] == [(1.0, k, 0, "converged", 0.01) for k in (1, 1, 2, 3)]
+    np.testing.assert_allclose([h[0] for h in solve.history], [0.160, 4.88e-3, 6.65e-4, 8.72e-7],
+                               rtol=0.01)
+    assert solve.tolerance == pytest.approx(0.5e-6, rel=1e-15)
+    assert solve.residual < solve.tolerance
+    assert simulation.steady_state(sim, {"test": 1.0}).factorisations == 0  # made once
+    stepper = simulation.Stepper(sim, 0.01)
+    step = stepper.step({"test": 1.0})
+    print("step:", step.iterations, step.linear_iterations, step.factorisations,
+          [(f"{r:.2e}", t, k, c, s, reach) for r, t, k, c, s, reach in step.history])
+    assert step.converged and not step.stalled
+    assert (step.iterations, step.linear_iterations, step.factorisations) == (3, 4, 1)
+    assert [h[1:] for h in step.history] == [(1.0, k, 0, "converged", 0.01) for k in (1, 1, 2)]
+    assert step.tolerance == pytest.approx(1e-4 * 0.5, rel=1e-15)
+    assert step.residual <= step.tolerance
