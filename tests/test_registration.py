@@ -968,3 +968,23 @@ def test_pairs_exactly_1e_9_of_the_spread_apart_share_a_point():
                   [0.25, 0.75, 0.5]])
     with pytest.raises(core.errors.FaceTissueError, match="pairs 1 and 2 share one face point"):
         reg.fit_transform(p, p * 2.0, "SIMILARITY")
+
+
+def test_kd_nearest_thins_only_for_a_spacing_past_the_edge():
+    """Every triangle's first edge 2^-6 long (rows 2^-7 apart across it): a spacing of
+    exactly that edge keeps every vertex (past the grid's last row, the slide starts from
+    it), only a larger one thins (one vertex per cube: from the row before)."""
+    reg = core.registration
+    h = 2.0 ** -6
+    x, y = np.meshgrid(np.arange(5) * h, np.arange(8) * h / 2, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    idx = np.arange(40).reshape(5, 8)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([c, d, a], -1).reshape(-1, 3)])
+    q = np.array([[2 * h, 3.5 * h + 0.1, 0.01]])
+    np.testing.assert_allclose(reg.kd_nearest(v, f, spacing=h)(q)[0], [[2 * h, 4.5 * h, 0]],
+                               atol=1e-15)
+    # twice the edge: one vertex of 2 x 4 (the first), the slide as long as the spacing
+    np.testing.assert_allclose(reg.kd_nearest(v, f, spacing=2 * h)(q)[0], [[2 * h, 4 * h, 0]],
+                               atol=1e-15)
