@@ -860,12 +860,13 @@ def test_the_similarity_part_of_a_mirror_turns_its_least_stretched_axis():
 # -- issue 18, more limits: each placed where the slip's answer differs ----------------------
 
 def test_pairs_nearer_than_1e_9_of_their_spread_share_a_point():
-    """Two of the pairs' points 1e-12 apart (spread 0.2): one point, refused; 1e-9 apart
-    (5 times the limit of 2e-10, a fifth of 1e-9 / 0.2): distinct, kept."""
+    """Two of the pairs' points 1e-12 or 1.5e-10 apart (spread 0.2, the limit 2e-10): one
+    point, refused; 1e-9 apart (5 times the limit, a fifth of 1e-9 / 0.2): distinct, kept."""
     reg = core.registration
     p = np.array([[0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0], [0, 0, 0.05],
                   [0, 0, 0.05]])
-    for gap, refused in ((1e-12, True), (1e-9, False)):
+    # (the spread is across the points, per axis: 0.2 here, not a point's own 0.1)
+    for gap, refused in ((1e-12, True), (1.5e-10, True), (1e-9, False)):
         q = p.copy()
         q[5, 0] += gap
         if refused:
@@ -904,8 +905,10 @@ def test_a_tiny_similarity_is_not_singular():
     np.testing.assert_allclose(s, m, rtol=1e-9, atol=1e-20)
     np.testing.assert_allclose(b, np.eye(3), atol=1e-9)
     reg.similarity_part(np.diag([1.0, 1.0, 2.0 ** -39, 1.0]))
-    with pytest.raises(core.errors.FaceTissueError, match="flattens"):
-        reg.similarity_part(np.diag([1.0, 1.0, 2.0 ** -40, 1.0]))
+    # 2^-40, and exactly 1e-12 (a diagonal's singular values are its own entries): refused
+    for small in (2.0 ** -40, 1e-12):
+        with pytest.raises(core.errors.FaceTissueError, match="flattens"):
+            reg.similarity_part(np.diag([1.0, 1.0, small, 1.0]))
 
 
 def test_icp_ending_exactly_1_5_times_its_start_keeps_where_it_went():
@@ -988,3 +991,16 @@ def test_kd_nearest_thins_only_for_a_spacing_past_the_edge():
     # twice the edge: one vertex of 2 x 4 (the first), the slide as long as the spacing
     np.testing.assert_allclose(reg.kd_nearest(v, f, spacing=2 * h)(q)[0], [[2 * h, 4 * h, 0]],
                                atol=1e-15)
+
+
+def test_the_distance_grid_takes_2_mm_steps_by_default():
+    """The plane 1 mm apart again, on 2 mm steps: within 1 mm of the true distance
+    (measured 1.00 mm; a 4 mm step reads 2 mm off)."""
+    reg = core.registration
+    x, y = np.meshgrid(np.linspace(-0.1, 0.1, 201), np.linspace(-0.1, 0.1, 201))
+    plane = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    rng = np.random.default_rng(1)
+    q = np.c_[rng.uniform(-0.09, 0.09, (2000, 2)), rng.uniform(-0.015, 0.015, 2000)]
+    err = np.abs(reg.distance_field(plane, 0.02)(q) - np.abs(q[:, 2]))
+    print(f"default grid: max error {err.max() * 1000:.2f} mm")
+    assert err.max() < 0.0011
