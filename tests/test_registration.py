@@ -1004,3 +1004,37 @@ def test_the_distance_grid_takes_2_mm_steps_by_default():
     err = np.abs(reg.distance_field(plane, 0.02)(q) - np.abs(q[:, 2]))
     print(f"default grid: max error {err.max() * 1000:.2f} mm")
     assert err.max() < 0.0011
+
+
+def test_the_global_search_runs_as_its_docstring_says(head_skin, monkeypatch):
+    """A scan in any pose: the best keep_top (16) starts refined by 10 rounds on 300 of
+    the scan's points, the best 3 and the centred guess by 20 on 1000, the last by 30 on
+    the scan (up to 20,000), trimmed by 0.3 and finally 0.2, all rigid; the winner the
+    centred guess or not, as the flag says."""
+    import scan_cases as sc
+
+    reg = core.registration
+    v, _f = sc.face_scan(200, 100, upper_only=True)
+    moved = sc.apply(sc.random_pose(np.random.default_rng(2)), v)
+    calls = []
+    original = reg.refine_icp
+
+    def recording(points, matrix, nearest, mode="RIGID", iterations=50, trim=0.2,
+                  tolerance=1e-7):
+        out = original(points, matrix, nearest, mode, iterations, trim, tolerance)
+        calls.append((len(points), iterations, trim, mode, out))
+        return out
+
+    monkeypatch.setattr(reg, "refine_icp", recording)
+    r = reg.register_scan(moved, *head_skin, name="scan")
+    assert "global search" in r.start and r.candidates > 1000
+    assert [c[:4] for c in calls] == ([(300, 10, 0.3, "RIGID")] * 16
+                                      + [(1000, 20, 0.3, "RIGID")] * 4
+                                      + [(len(v), 30, 0.2, "RIGID")])
+    longer = [c[4] for c in calls[16:20]]
+    ranks = [reg.truncated_distance(reg.sample(moved, 1000), x.matrix,
+                                    reg.kd_nearest(head_skin[0], head_skin[1], spacing=0.004),
+                                    0.001) for x in longer]
+    assert r.centred == (int(np.argmin(ranks)) == 3)
+    err = np.linalg.norm(sc.apply(r.matrix, moved) - v, axis=1)
+    assert np.percentile(err, 95) < 0.02e-3
