@@ -866,7 +866,8 @@ def test_following_a_bones_translation_translates_the_tissue():
 def test_a_steady_states_newton_path_as_measured():
     """A 7 x 7 slab under a muscle at full pull: Newton with the rest factorisation alone
     (made once, no other), full steps, conjugate gradients converging each time; the last
-    step under 0.1 um (the stall test ends it); a bake's
+    step under 0.1 um with the residual under the tolerance (converged, not stalled; asked
+    for 1e-15 of the pull, stalled); a bake's
     first step the same with its own factorisation (measured: 4 steps, 7 CG iterations; 3
     and 4)."""
     simulation = core.simulation
@@ -875,7 +876,7 @@ def test_a_steady_states_newton_path_as_measured():
     solve = simulation.steady_state(sim, {"test": 1.0})
     print("steady:", solve.iterations, solve.linear_iterations, solve.factorisations,
           [(f"{r:.2e}", t, k, c, s, reach) for r, t, k, c, s, reach in solve.history])
-    assert solve.converged and solve.stalled
+    assert solve.converged and not solve.stalled  # under the tolerance after that step
     assert (solve.iterations, solve.linear_iterations, solve.factorisations) == (4, 7, 1)
     assert [h[1:] for h in solve.history] == [(1.0, k, 0, "converged", 0.01) for k in (1, 1, 2, 3)]
     np.testing.assert_allclose([h[0] for h in solve.history], [0.160, 4.88e-3, 6.65e-4, 8.72e-7],
@@ -883,6 +884,10 @@ def test_a_steady_states_newton_path_as_measured():
     assert solve.tolerance == pytest.approx(0.5e-6, rel=1e-15)
     assert solve.residual < solve.tolerance
     assert simulation.steady_state(sim, {"test": 1.0}).factorisations == 0  # made once
+    # asked for a tolerance it cannot reach (1e-15 of the pull): the stall test ends it
+    stuck = sim.minimise(sim.x0, np.array([1.0]), key="static", tolerance=1e-15)
+    assert stuck.converged and stuck.stalled and stuck.iterations == 4
+    assert stuck.tolerance < stuck.residual <= 1e-3 * 0.5
     stepper = simulation.Stepper(sim, 0.01)
     step = stepper.step({"test": 1.0})
     print("step:", step.iterations, step.linear_iterations, step.factorisations,

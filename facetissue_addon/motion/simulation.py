@@ -772,8 +772,10 @@ class Simulation:
                 moved, REACH_START / 4)
             if t == 1.0 and np.abs(step).max() <= step_tolerance:
                 # a step this small with a force left means a node pressed on the guard
-                done = float(np.abs(grad[self.free]).max()) <= STALL_TOLERANCE * scale
-                solve.stalled = done
+                left = float(np.abs(grad[self.free]).max())
+                done = left <= STALL_TOLERANCE * scale
+                # stalled: converged by this test alone, the residual not under tolerance
+                solve.stalled = done and left > tolerance * scale
                 break
         gf = grad[self.free].ravel()
         solve.residual = float(np.abs(gf).max(initial=0.0))
