@@ -1038,3 +1038,21 @@ def test_the_global_search_runs_as_its_docstring_says(head_skin, monkeypatch):
     assert r.centred == (int(np.argmin(ranks)) == 3)
     err = np.linalg.norm(sc.apply(r.matrix, moved) - v, axis=1)
     assert np.percentile(err, 95) < 0.02e-3
+
+
+def test_truncated_distance_moves_the_points_first():
+    """Points 1 mm over the plane z = 0, moved 2 mm up (and turned about z, which keeps
+    their heights): 3 mm each, counted up to the cap."""
+    from scipy.spatial.transform import Rotation
+
+    reg = core.registration
+    pts = np.c_[np.random.default_rng(15).uniform(-0.05, 0.05, (6, 2)), np.full(6, 0.001)]
+
+    def plane(p):
+        return p * [1, 1, 0], np.tile([0.0, 0.0, 1.0], (len(p), 1))
+
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec([0, 0, 0.7]).as_matrix()
+    m[:3, 3] = (0.01, -0.02, 0.002)
+    assert reg.truncated_distance(pts, m, plane, 0.01) == pytest.approx(0.003, abs=1e-15)
+    assert reg.truncated_distance(pts, m, plane, 0.0025) == pytest.approx(0.0025, abs=1e-15)
