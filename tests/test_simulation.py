@@ -246,6 +246,9 @@ def test_a_bakes_steps_and_a_steppers_state_by_hand(monkeypatch):
     frames = list(simulation.animate(sim, lambda f: {"test": f / 4}, [0, 2, 4], fps=10,
                                      substeps=2))
     assert made == [1 / 20]
+    list(simulation.animate(sim, lambda f: {"test": 0.0}, [0]))  # by default 24 fps, 2 steps
+    assert made == [1 / 20, 1 / 48] and len(log) == 8
+    del made[1:], log[6:]
     np.testing.assert_allclose(log, [0.0, 0.0, 0.25, 0.5, 0.75, 1.0])
     assert [f.fraction for f in frames] == pytest.approx([1 / 3, 2 / 3, 1.0])
     assert [f.message for f in frames] == ["frame 0 (1 of 3)", "frame 2 (2 of 3)",
