@@ -855,3 +855,204 @@ def test_the_similarity_part_of_a_mirror_turns_its_least_stretched_axis():
     scale = np.cbrt(1.4 * 1.2 * 1.0)
     np.testing.assert_allclose(s[:3, :3] / scale, q, atol=1e-12)
     np.testing.assert_allclose(s[:3, :3] @ b, m[:3, :3], atol=1e-12)
+
+
+# -- issue 18, more limits: each placed where the slip's answer differs ----------------------
+
+def test_pairs_nearer_than_1e_9_of_their_spread_share_a_point():
+    """Two of the pairs' points 1e-12 or 1.5e-10 apart (spread 0.2, the limit 2e-10): one
+    point, refused; 1e-9 apart (5 times the limit, a fifth of 1e-9 / 0.2): distinct, kept."""
+    reg = core.registration
+    p = np.array([[0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0], [0, 0, 0.05],
+                  [0, 0, 0.05]])
+    # (the spread is across the points, per axis: 0.2 here, not a point's own 0.1)
+    for gap, refused in ((1e-12, True), (1.5e-10, True), (1e-9, False)):
+        q = p.copy()
+        q[5, 0] += gap
+        if refused:
+            with pytest.raises(core.errors.FaceTissueError, match="pairs 5 and 6 share one"):
+                reg.fit_transform(q, q + 0.01, "RIGID")
+        else:
+            fit = reg.fit_transform(q, q + 0.01, "RIGID")
+            np.testing.assert_allclose(fit.matrix[:3, 3], 0.01, atol=1e-12)
+
+
+def test_four_pairs_are_enough_for_an_affine_fit():
+    reg = core.registration
+    p = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])
+    a = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]])
+    fit = reg.fit_transform(p, p @ a.T + [0.01, 0.02, 0.03], "AFFINE")
+    np.testing.assert_allclose(fit.matrix[:3, :3], a, atol=1e-12)
+    np.testing.assert_allclose(fit.matrix[:3, 3], [0.01, 0.02, 0.03], atol=1e-12)
+    # a similarity from 3 pairs (a right triangle, scaled by 2 and turned)
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_rotvec([0.2, -0.4, 0.9]).as_matrix()
+    fit = reg.fit_transform(p[:3], 2.0 * p[:3] @ r.T, "SIMILARITY")
+    np.testing.assert_allclose(fit.matrix[:3, :3], 2.0 * r, atol=1e-12)
+
+
+def test_a_tiny_similarity_is_not_singular():
+    """A similarity scaling by 1e-7 (singular values all 1e-7): its own similarity part;
+    the limit is relative (1e-12 of the largest singular value): 2^-39 kept, 2^-40 not."""
+    from scipy.spatial.transform import Rotation
+
+    reg = core.registration
+    m = np.eye(4)
+    m[:3, :3] = 1e-7 * Rotation.from_rotvec([0.5, 0.1, -0.3]).as_matrix()
+    m[:3, 3] = (0.1, 0.2, 0.3)
+    s, b = reg.similarity_part(m)
+    np.testing.assert_allclose(s, m, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(b, np.eye(3), atol=1e-9)
+    reg.similarity_part(np.diag([1.0, 1.0, 2.0 ** -39, 1.0]))
+    # 2^-40, and exactly 1e-12 (a diagonal's singular values are its own entries): refused
+    for small in (2.0 ** -40, 1e-12):
+        with pytest.raises(core.errors.FaceTissueError, match="flattens"):
+            reg.similarity_part(np.diag([1.0, 1.0, small, 1.0]))
+
+
+def test_icp_ending_exactly_1_5_times_its_start_keeps_where_it_went():
+    """Matches off sideways (along the surface: no step, one round), 2^-10 at the start
+    and then exactly 1.5 (1.75) times that: 1.5 is not past the limit, 1.75 is."""
+    reg = core.registration
+    k = np.arange(8.0)
+    pts = np.stack([k % 4 / 16, k // 4 / 16, (k % 3) / 32], axis=1)  # binary-exact
+    normal = np.array([0.0, 0.0, 1.0])
+    for later, diverged in ((1.5, False), (1.75, True)):
+        calls = []
+
+        def sideways(p, calls=calls, later=later):
+            off = 2.0 ** -10 * (1.0 if not calls else later)
+            calls.append(1)
+            return p + [off, 0.0, 0.0], np.broadcast_to(normal, p.shape).copy()
+
+        r = reg.refine_icp(pts, np.eye(4), sideways, "RIGID", trim=0.0)
+        assert r.iterations == 1 and r.rms_before == 2.0 ** -10
+        assert r.rms_after == 2.0 ** -10 * (1.0 if diverged else later)
+        assert r.kept_fraction == 1.0
+
+
+def test_the_skins_front_is_below_its_tenth_percentile_not_at_it():
+    """101 skin points, y = 0..100: the 10th percentile is y = 10 exactly, the front the
+    ten points before it."""
+    reg = core.registration
+    k = np.arange(101.0)
+    skin = np.stack([np.where(k < 10, 1.0, 50.0), k, np.where(k < 10, 2.0, -40.0)], axis=1)
+    t = reg.centred_start(np.zeros((2, 3)), skin)
+    np.testing.assert_array_equal(t, [1.0, 0.0, 2.0])
+
+
+def test_candidate_poses_lay_the_scans_flattest_axis_on_the_skins_outward_normal_first():
+    """The first of each pose pair maps the scan's flattest principal axis (the sign SVD
+    gives it) onto the skin's outward normal: +z, and -z for a skin whose normals say so."""
+    from shapes import grid
+
+    reg = core.registration
+    x, y, _t = grid(11, 11, -0.05, 0.05, -0.05, 0.05)
+    skin = np.stack([x, y, np.zeros_like(x)], 1)
+    sx, sy, _t = grid(9, 9, -0.02, 0.02, -0.02, 0.015)
+    scan = apply(known_similarity() / [[1.37], [1.37], [1.37], [1]],
+                 np.stack([sx, sy, np.zeros_like(sx)], 1))
+    axis = np.linalg.svd(scan - scan.mean(axis=0))[2][2]
+    for up in (1.0, -1.0):
+        poses = reg.candidate_poses(scan, skin, np.tile([0, 0, up], (len(skin), 1)))
+        r = poses[:, :3, :3].reshape(-1, 2, 12, 3, 3)
+        np.testing.assert_allclose(r[:, 0] @ axis, np.broadcast_to([0, 0, up], r[:, 0, :, 0].shape),
+                                   atol=1e-12)
+        np.testing.assert_allclose(r[:, 1] @ axis, np.broadcast_to([0, 0, -up],
+                                                                   r[:, 1, :, 0].shape), atol=1e-12)
+
+
+def test_pairs_exactly_1e_9_of_the_spread_apart_share_a_point():
+    """The spread exactly 1 and two points exactly 1e-9 apart (sqrt(x^2) is x in floating
+    point): at the limit, so one point."""
+    reg = core.registration
+    p = np.array([[0.0, 0, 0], [1e-9, 0, 0], [1.0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5],
+                  [0.25, 0.75, 0.5]])
+    with pytest.raises(core.errors.FaceTissueError, match="pairs 1 and 2 share one face point"):
+        reg.fit_transform(p, p * 2.0, "SIMILARITY")
+
+
+def test_kd_nearest_thins_only_for_a_spacing_past_the_edge():
+    """Every triangle's first edge 2^-6 long (rows 2^-7 apart across it): a spacing of
+    exactly that edge keeps every vertex (past the grid's last row, the slide starts from
+    it), only a larger one thins (one vertex per cube: from the row before)."""
+    reg = core.registration
+    h = 2.0 ** -6
+    x, y = np.meshgrid(np.arange(5) * h, np.arange(8) * h / 2, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    idx = np.arange(40).reshape(5, 8)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([c, d, a], -1).reshape(-1, 3)])
+    q = np.array([[2 * h, 3.5 * h + 0.1, 0.01]])
+    np.testing.assert_allclose(reg.kd_nearest(v, f, spacing=h)(q)[0], [[2 * h, 4.5 * h, 0]],
+                               atol=1e-15)
+    # twice the edge: one vertex of 2 x 4 (the first), the slide as long as the spacing
+    np.testing.assert_allclose(reg.kd_nearest(v, f, spacing=2 * h)(q)[0], [[2 * h, 4 * h, 0]],
+                               atol=1e-15)
+
+
+def test_the_distance_grid_takes_2_mm_steps_by_default():
+    """The plane 1 mm apart again, on 2 mm steps: within 1 mm of the true distance
+    (measured 1.00 mm; a 4 mm step reads 2 mm off)."""
+    reg = core.registration
+    x, y = np.meshgrid(np.linspace(-0.1, 0.1, 201), np.linspace(-0.1, 0.1, 201))
+    plane = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    rng = np.random.default_rng(1)
+    q = np.c_[rng.uniform(-0.09, 0.09, (2000, 2)), rng.uniform(-0.015, 0.015, 2000)]
+    err = np.abs(reg.distance_field(plane, 0.02)(q) - np.abs(q[:, 2]))
+    print(f"default grid: max error {err.max() * 1000:.2f} mm")
+    assert err.max() < 0.0011
+
+
+def test_the_global_search_runs_as_its_docstring_says(head_skin, monkeypatch):
+    """A scan in any pose: the best keep_top (16) starts refined by 10 rounds on 300 of
+    the scan's points, the best 3 and the centred guess by 20 on 1000, the last by 30 on
+    the scan (up to 20,000), trimmed by 0.3 and finally 0.2, all rigid; the winner the
+    centred guess or not, as the flag says."""
+    import scan_cases as sc
+
+    reg = core.registration
+    v, _f = sc.face_scan(200, 100, upper_only=True)
+    moved = sc.apply(sc.random_pose(np.random.default_rng(2)), v)
+    calls = []
+    original = reg.refine_icp
+
+    def recording(points, matrix, nearest, mode="RIGID", iterations=50, trim=0.2,
+                  tolerance=1e-7):
+        out = original(points, matrix, nearest, mode, iterations, trim, tolerance)
+        calls.append((len(points), iterations, trim, mode, out))
+        return out
+
+    monkeypatch.setattr(reg, "refine_icp", recording)
+    r = reg.register_scan(moved, *head_skin, name="scan")
+    assert "global search" in r.start and r.candidates > 1000
+    assert [c[:4] for c in calls] == ([(300, 10, 0.3, "RIGID")] * 16
+                                      + [(1000, 20, 0.3, "RIGID")] * 4
+                                      + [(len(v), 30, 0.2, "RIGID")])
+    longer = [c[4] for c in calls[16:20]]
+    ranks = [reg.truncated_distance(reg.sample(moved, 1000), x.matrix,
+                                    reg.kd_nearest(head_skin[0], head_skin[1], spacing=0.004),
+                                    0.001) for x in longer]
+    assert r.centred == (int(np.argmin(ranks)) == 3)
+    err = np.linalg.norm(sc.apply(r.matrix, moved) - v, axis=1)
+    assert np.percentile(err, 95) < 0.02e-3
+
+
+def test_truncated_distance_moves_the_points_first():
+    """Points 1 mm over the plane z = 0, moved 2 mm up (and turned about z, which keeps
+    their heights): 3 mm each, counted up to the cap."""
+    from scipy.spatial.transform import Rotation
+
+    reg = core.registration
+    pts = np.c_[np.random.default_rng(15).uniform(-0.05, 0.05, (6, 2)), np.full(6, 0.001)]
+
+    def plane(p):
+        return p * [1, 1, 0], np.tile([0.0, 0.0, 1.0], (len(p), 1))
+
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec([0, 0, 0.7]).as_matrix()
+    m[:3, 3] = (0.01, -0.02, 0.002)
+    assert reg.truncated_distance(pts, m, plane, 0.01) == pytest.approx(0.003, abs=1e-15)
+    assert reg.truncated_distance(pts, m, plane, 0.0025) == pytest.approx(0.0025, abs=1e-15)
