@@ -590,3 +590,24 @@ def test_couch_touching_the_head_is_not_skin_or_bone():
     far = ~ph.near_features(result.skin.vertices.astype(np.float64))
     # where the plate presses on the head the skin follows the plate's face
     assert np.median(d[far]) < 0.5
+
+
+def test_specks_alone_are_no_surface_and_say_so():
+    """One bright voxel: on the scan's face its iso-surface is 4 triangles, inside it 8;
+    either is a speck (under 64 triangles), so there is no bone surface, said with the
+    specks (an empty surface came back before). A surface of under 4 triangles is none
+    at all."""
+    s, err = core.surfaces, core.errors.FaceTissueError
+    affine = np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]]
+    for where, count in (((0, 5, 5), 4), ((5, 5, 5), 8)):
+        hu = np.full((11, 11, 11), -1000, np.int16)
+        hu[where] = 1000
+        with pytest.raises(err, match=rf"no bone surface at 0 HU, only 1 small piece\(s\) of "
+                                      rf"{count} triangles in all"):
+            core.progress.run(s.iso_surface(core.volume.Volume(hu, affine, "speck"), 0.0,
+                                            "bone", outer_only=False, target_faces=0))
+    hu = np.full((11, 11, 11), -1000, np.int16)
+    hu[0, 0, 5] = 1000  # on an edge of the scan: 2 triangles
+    with pytest.raises(err, match=r"speck: no bone surface at 0 HU$"):
+        core.progress.run(s.iso_surface(core.volume.Volume(hu, affine, "speck"), 0.0, "bone",
+                                        outer_only=False, target_faces=0))

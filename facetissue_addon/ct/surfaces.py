@@ -537,6 +537,11 @@ def iso_surface(vol: Volume, threshold: float, name: str, *, outer_only: bool,
         raise FaceTissueError(f"{vol.source}: no {name} surface at {threshold:g} HU")
     yield Progress(0.45, f"{name}: removing small pieces from {len(f):,} triangles")
     v_mm, f, removed, removed_faces = _remove_small_pieces(v_mm, f, outer_only, min_piece_fraction)
+    if not len(f):  # specks only: no surface, not an empty one
+        raise FaceTissueError(
+            f"{vol.source}: no {name} surface at {threshold:g} HU, only {removed} small "
+            f"piece(s) of {removed_faces:,} triangles in all: choose a threshold inside the "
+            f"{name}'s values")
     t_clean = time.perf_counter()
     yield Progress(0.5, f"{name}: decimating {len(f):,} to {target_faces:,} triangles"
                    if target_faces and len(f) > target_faces else f"{name}: {len(f):,} triangles")
