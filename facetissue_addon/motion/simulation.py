@@ -690,9 +690,12 @@ class Simulation:
         self._factor("static", self.x0, np.zeros(len(self.muscles.muscles)), None, None)
 
     def factorise(self, x, a, contact=None, inertia_diag=None):
-        """One sparse factorisation of the (positive part of the) Hessian at ``x``
-        (``cholesky.factor_spd``: CHOLMOD where installed, else SuperLU)."""
-        lu = factor_spd(self.hessian(x, a, contact, inertia_diag))
+        """One sparse factorisation of the (positive part of the) Hessian at ``x``: SuperLU
+        in its symmetric mode. CHOLMOD factors it in half the time, but the live preview
+        then made 2 factorisations in 10 updates in Blender 4.3, not 1: the solver's
+        refactorisation test sits on conjugate gradients' iteration count, which round-off
+        moves, so the simulation keeps the factorisation its figures were pinned with."""
+        lu = factor_spd(self.hessian(x, a, contact, inertia_diag), "SUPERLU")
         self.factorisations += 1
         return lu
 
