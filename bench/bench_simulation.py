@@ -7,7 +7,7 @@ The tissue: the phantom's face (the front of its skin ellipsoid, --face vertices
 --face mass-spring nodes) over its skull ellipsoid, 11-17 mm thick; four linear muscles
 (cheeks and brows, left and right, 8 N, 15 degree zones) at full activation move the
 skin up to about 5 mm. The peer: one SuperLU factorisation of the rest Hessian on the
-free DOFs (what every solve starts from); ours is CHOLMOD where installed. Timed: the
+free DOFs (what every solve starts from), and CHOLMOD of it where installed. Timed: the
 steady state cold (the model built, its factorisation made) and warm (the factorisation
 kept, another activation set), a --frames bake at 24 fps (backward Euler, one step a
 frame, activations ramped over a second), and the live preview (2 Newton steps per
@@ -116,6 +116,7 @@ def main():
 
     t_factor = best_of(factorise)
     t_ours = best_of(factorise_ours)
+    t_chol = best_of(lambda: core.cholesky.factor_spd(hessian))
     method = core.cholesky.factor_spd(hessian).method
     last = {}
     t_cold = best_of(lambda: last.setdefault("cold", cold()))
@@ -130,8 +131,10 @@ def main():
           f"largest skin move {moved:.1f} mm, "
           f"{int(sim_mod.inverted_prisms(ms, solve.positions).sum())} inverted")
     print(f"  peer: one SuperLU factorisation     {t_factor * 1000:8.1f} ms  1.00")
-    print(f"  ours: the Hessian made, {method:8s}  {t_ours * 1000:8.1f} ms  "
+    print(f"  ours: the Hessian made and factored {t_ours * 1000:8.1f} ms  "
           f"{t_ours / t_factor:.2f}")
+    print(f"  the same matrix by {method:8s}         {t_chol * 1000:8.1f} ms  "
+          f"{t_chol / t_factor:.2f}  (the fill's and the adaptation's factoriser)")
     print(f"  steady state, cold (build, factor)  {t_cold * 1000:8.1f} ms  "
           f"{t_cold / t_factor:.2f}")
     print(f"  steady state, warm (factor kept)    {t_warm * 1000:8.1f} ms  "
