@@ -147,6 +147,7 @@ class SeriesInfo:
 class _Header:
     ds: object  # pydicom Dataset: the header tags only
     pixels_at: int  # file offset where reading stopped: the Pixel Data element, if any
+    pixels_head: bytes  # the 12 bytes there: that element's tag, VR and length
 
 
 def _header(path: str) -> _Header | None:
@@ -158,7 +159,8 @@ def _header(path: str) -> _Header | None:
             # pydicom stops at Pixel Data and leaves the file there: its offset is kept so
             # that native pixels are read without a second parse
             ds = pydicom.dcmread(fh, stop_before_pixels=True, specific_tags=HEADER_TAGS)
-            return _Header(ds, fh.tell())
+            at = fh.tell()
+            return _Header(ds, at, fh.read(12))
     except (InvalidDicomError, OSError, EOFError, ValueError, TypeError, KeyError,
             AttributeError):
         # Not a DICOM file (or not one we can parse): the folder may hold other files.
@@ -199,7 +201,7 @@ def _group_item(group, sequence: str):
     return seq[0] if len(seq) else None
 
 
-def _native(path: str, header: _Header, frames: int, size: tuple[int, int],
+def _native(header: _Header, frames: int, size: tuple[int, int],
             samples: int) -> tuple[int, str] | None:
     """Where a single-frame, uncompressed, little-endian, one-sample image's pixels lie,
     read from the Pixel Data element's own header; None for anything else."""
@@ -209,9 +211,7 @@ def _native(path: str, header: _Header, frames: int, size: tuple[int, int],
     if ts not in (IMPLICIT_LITTLE, EXPLICIT_LITTLE) or frames != 1 or samples != 1 \
             or bits not in (8, 16):
         return None
-    with open(path, "rb") as fh:
-        fh.seek(header.pixels_at)
-        head = fh.read(12)
+    head = header.pixels_head
     if len(head) < 8 or head[:4] != b"\xe0\x7f\x10\x00":  # (7FE0,0010) little-endian
         return None
     if ts == IMPLICIT_LITTLE:
@@ -261,7 +261,7 @@ def _images(path: str, header: _Header) -> list[_Image]:
         maker=" ".join(_text(ds.get(k)) for k in ("Manufacturer", "ManufacturerModelName",
                                                   "ImageType", "SeriesDescription")).upper(),
     )
-    common["native"] = _native(path, header, frames, common["size"], common["samples"])
+    common["native"] = _native(header, frames, common["size"], common["samples"])
     out = []
     for i in range(frames):
         spacing = _float_list(value(i, "PixelMeasuresSequence", "PixelSpacing"), 2)
