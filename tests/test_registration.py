@@ -609,18 +609,26 @@ def test_patch_normals_of_a_folded_plane_see_only_their_radius():
     assert abs(two[0] @ normal) == pytest.approx(1.0, abs=1e-12)
 
 
+def _flat_skin_and_scan(skin_side: int, scan_top: float):
+    """A flat skin (z = 0, ``skin_side`` x ``skin_side`` points 10 cm across) and a flat
+    9 x 9 scan patch (4 cm wide, from y = -2 cm to ``scan_top``) turned and moved rigidly
+    (the known similarity with its scale taken out)."""
+    from shapes import grid
+
+    x, y, _t = grid(skin_side, skin_side, -0.05, 0.05, -0.05, 0.05)
+    skin = np.stack([x, y, np.zeros_like(x)], 1)
+    sx, sy, _t = grid(9, 9, -0.02, 0.02, -0.02, scan_top)
+    scan = apply(known_similarity() / [[1.37], [1.37], [1.37], [1]],
+                 np.stack([sx, sy, np.zeros_like(sx)], 1))
+    return skin, scan
+
+
 def test_candidate_poses_lay_a_flat_scan_on_a_flat_skin_in_every_turn():
     """A flat scan patch and a flat skin (z = 0): every pose puts the scan in the skin's
     plane, its central point on a skin point, 2 x 12 poses per skin point 30 degrees
     apart about the normal."""
-    from shapes import grid
-
     reg = core.registration
-    x, y, _t = grid(21, 21, -0.05, 0.05, -0.05, 0.05)
-    skin = np.stack([x, y, np.zeros_like(x)], 1)
-    sx, sy, _t = grid(9, 9, -0.02, 0.02, -0.02, 0.02)
-    scan = apply(known_similarity() / [[1.37], [1.37], [1.37], [1]],
-                 np.stack([sx, sy, np.zeros_like(sx)], 1))
+    skin, scan = _flat_skin_and_scan(21, 0.02)
     poses = reg.candidate_poses(scan, skin, np.tile([0, 0, 1.0], (len(skin), 1)))
     anchors = reg.spread(skin, 0.02)
     assert len(poses) == len(anchors) * 24 == 36 * 24
@@ -945,14 +953,8 @@ def test_the_skins_front_is_below_its_tenth_percentile_not_at_it():
 def test_candidate_poses_lay_the_scans_flattest_axis_on_the_skins_outward_normal_first():
     """The first of each pose pair maps the scan's flattest principal axis (the sign SVD
     gives it) onto the skin's outward normal: +z, and -z for a skin whose normals say so."""
-    from shapes import grid
-
     reg = core.registration
-    x, y, _t = grid(11, 11, -0.05, 0.05, -0.05, 0.05)
-    skin = np.stack([x, y, np.zeros_like(x)], 1)
-    sx, sy, _t = grid(9, 9, -0.02, 0.02, -0.02, 0.015)
-    scan = apply(known_similarity() / [[1.37], [1.37], [1.37], [1]],
-                 np.stack([sx, sy, np.zeros_like(sx)], 1))
+    skin, scan = _flat_skin_and_scan(11, 0.015)
     axis = np.linalg.svd(scan - scan.mean(axis=0))[2][2]
     for up in (1.0, -1.0):
         poses = reg.candidate_poses(scan, skin, np.tile([0, 0, up], (len(skin), 1)))
