@@ -70,10 +70,16 @@ def _compact(v, f):
 
 
 def make_scan(ext, skin_vertices: np.ndarray, skin_faces: np.ndarray, folder: pathlib.Path,
-              kind: str = "obj", faces: int = 30000, in_ct_frame: bool = False) -> pathlib.Path:
+              kind: str = "obj", faces: int = 30000, in_ct_frame: bool = False,
+              to_scanner: np.ndarray | None = None, upper_only: bool = False,
+              eye_holes: float = 0.0) -> pathlib.Path:
     """Write the scan of the CT skin (world vertices, metres, and triangles) into
     ``folder`` as ``scan.obj`` (with .mtl and .png) or ``scan.ply``; returns its path.
-    ``in_ct_frame``: leave it where the CT has it (still in millimetres)."""
+    ``in_ct_frame``: leave it where the CT has it (still in millimetres); ``to_scanner``
+    (4x4, metres): the CT's frame to the scanner's, instead of ``scanner_to_ct``'s
+    inverse. ``upper_only``: only what lies above 20 mm below the nose tip (no mouth, no
+    chin); ``eye_holes``: the radius (metres) of a hole where each eye is, seen from the
+    front (scanners are blind on the cornea)."""
     surfaces = __import__(f"{ext.__name__}.facetissue_addon.ct.surfaces", fromlist=["x"])
     folder.mkdir(parents=True, exist_ok=True)
     v = np.asarray(skin_vertices, np.float64)
@@ -84,6 +90,12 @@ def make_scan(ext, skin_vertices: np.ndarray, skin_faces: np.ndarray, folder: pa
     tip = head[np.argmin(head[:, 1])]
     p = v[f].mean(axis=1)
     keep = (p[:, 1] < tip[1] + 0.14) & (p[:, 2] > tip[2] - 0.13)
+    if upper_only:
+        keep &= p[:, 2] > tip[2] - 0.02
+    for side in (-1.0, 1.0):  # the eyes: 32 mm to each side of the nose, 35 mm above its tip
+        eye = np.array([tip[0] + side * 0.032, tip[2] + 0.035])
+        front = p[:, 1] < tip[1] + 0.06
+        keep &= ~(front & (np.hypot(*(p[:, [0, 2]] - eye).T) < eye_holes))
     v, f = _compact(v, f[keep])
     # Re-meshed: every triangle split in four, then simplified to another count, so no
     # vertex and no triangle is the CT skin's.
@@ -92,7 +104,8 @@ def make_scan(ext, skin_vertices: np.ndarray, skin_faces: np.ndarray, folder: pa
     uv = _cylinder_uv(v, v.mean(axis=0))
     tex = painted_texture()
     # Into the scanner's frame, in millimetres.
-    to_scanner = np.eye(4) if in_ct_frame else np.linalg.inv(scanner_to_ct())
+    if to_scanner is None:
+        to_scanner = np.eye(4) if in_ct_frame else np.linalg.inv(scanner_to_ct())
     vs = (v @ to_scanner[:3, :3].T + to_scanner[:3, 3]) * 1000.0
     if kind == "obj":
         from PIL import Image

@@ -1,7 +1,7 @@
 """The whole pipeline headless: ``blender -b --command facetissue run ...``.
 
     blender -b --command facetissue run --ct CT --face FACE.obj --out OUT.blend
-        [--scan SCAN.obj] [--scan-units 0.001] [--no-adapt]
+        [--scan SCAN.obj] [--scan-units 0.001] [--scan-landmarks pairs.csv] [--no-adapt]
         [--export tissue.vtu] [--landmarks pairs.csv] [--max-thickness 0.03]
 
 ``--ct`` may be a folder of scans (each subfolder, or each .nrrd/.nii/.tif file, is one
@@ -81,7 +81,8 @@ def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
                  face_units: float | None = None, fill: str = 'BIHARMONIC',
                  target_faces: int = 50000, scan: str | None = None,
                  scan_units: float | None = None, adapt: bool = True,
-                 resolution: int = 2048, series: str = "") -> dict:
+                 resolution: int = 2048, series: str = "",
+                 scan_landmarks: str | None = None) -> dict:
     """CT and face in (and the subject's optical scan), a .blend (and an export) out;
     returns the numbers of each step.
 
@@ -99,7 +100,10 @@ def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
             summary["steps"][clock[1]] = round(now - clock[0], 3)
         clock[:] = [now, name or text]
 
-    for what, path in (("face", face), ("scan", scan), ("landmarks", landmarks)):
+    if scan_landmarks and not scan:
+        raise FaceTissueError("--scan-landmarks pairs the scan with the CT: give --scan too")
+    for what, path in (("face", face), ("scan", scan), ("landmarks", landmarks),
+                       ("scan landmarks", scan_landmarks)):
         if path and not os.path.exists(path):
             raise FaceTissueError(f"{what}: {path} does not exist")
     folder = os.path.dirname(os.path.abspath(out))
@@ -122,7 +126,8 @@ def run_pipeline(ct: str, face: str, out: str, export: str | None = None,
         step(4, f"scan {scan}, registered onto the CT skin", "scan import and registration")
         load_mesh(scan, 'SCAN', scan_units)
         summary["scan_import"] = s.scan_report
-        _call(bpy.ops.facetissue.register_scan, "scan registration")
+        _call(bpy.ops.facetissue.register_scan, "scan registration",
+              pairs_file=os.path.abspath(scan_landmarks) if scan_landmarks else "")
         summary["scan_registration"] = s.scan_report
         target = s.scan
     step(5, f"face {face}", "face import")
@@ -252,6 +257,10 @@ def parser() -> argparse.ArgumentParser:
                                     "CT skin, the face adapted to it, its colour transferred")
     run.add_argument("--scan-units", type=float, default=None,
                      help="metres per scan unit (guessed from the scan's size when not given)")
+    run.add_argument("--scan-landmarks",
+                     help="landmark pairs CSV for the scan (scan_x..z in its mesh's coordinates "
+                          "as imported, ct_x..z in patient mm): its registration starts from "
+                          "them, not from a global search")
     run.add_argument("--no-adapt", action="store_true",
                      help="do not adapt the face (it is only placed, by similarity)")
     run.add_argument("--out", required=True,
@@ -295,7 +304,7 @@ def _run(args) -> int:
     options = {"max_thickness": args.max_thickness, "face_units": args.face_units,
                "target_faces": args.target_faces, "landmarks": args.landmarks,
                "scan": args.scan, "scan_units": args.scan_units, "adapt": not args.no_adapt,
-               "series": args.series}
+               "series": args.series, "scan_landmarks": args.scan_landmarks}
     if is_scan_folder(args.ct):
         if args.scan:
             raise FaceTissueError("--scan is one subject's scan: give it with one CT, not "

@@ -2,10 +2,11 @@
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, IntProperty
+from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..facetissue_addon.errors import FaceTissueError
 from ..facetissue_addon.face import registration as reg
+from ..facetissue_addon.face.landmarks import read_pairs
 from ..scene.attributes import selected_vertices
 from ..scene.meshes import (
     apply_transform,
@@ -222,13 +223,19 @@ class FACETISSUE_OT_refine_icp(bpy.types.Operator):
 class FACETISSUE_OT_register_scan(bpy.types.Operator):
     """Register the subject's scan onto the CT skin (rigid) from any pose: from where it is
     when it already lies on the skin, else by a global search over orientations and
-    trimmed ICP; refused (nothing moved) when no pose puts most of the scan on the skin"""
+    trimmed ICP, or from 3 or more landmark pairs in a CSV; refused (nothing moved) when no
+    pose puts most of the scan on the skin"""
 
     bl_idname = "facetissue.register_scan"
     bl_label = "Register Scan to CT"
     bl_options = {'REGISTER', 'UNDO'}
 
-    iterations: IntProperty(name="Iterations", default=50, min=1, max=1000)
+    iterations: IntProperty(name="Iterations", default=30, min=1, max=1000,
+                            description="Rounds of the final trimmed ICP on the scan")
+    pairs_file: StringProperty(
+        name="Pairs", subtype='FILE_PATH', default="",
+        description="Optional CSV of 3 or more landmark pairs to start from: scan_x, scan_y, "
+                    "scan_z (the scan mesh's coordinates) and ct_x, ct_y, ct_z (patient mm)")
 
     @reports_errors
     def execute(self, context):
@@ -241,8 +248,14 @@ class FACETISSUE_OT_register_scan(bpy.types.Operator):
         if scan.mode == 'EDIT':
             bpy.ops.object.mode_set(mode='OBJECT')
         before = world_vertices(scan)
+        pairs = None
+        if self.pairs_file:
+            local, ct_mm = read_pairs(bpy.path.abspath(self.pairs_file), "scan")
+            m = np.array(scan.matrix_world)
+            pairs = (local @ m[:3, :3].T + m[:3, 3], ct_mm / 1000.0)
         result = reg.register_scan(before, world_vertices(s.ct_skin),
-                                   mesh_triangles(s.ct_skin.data), name=scan.name)
+                                   mesh_triangles(s.ct_skin.data), name=scan.name, pairs=pairs,
+                                   iterations=self.iterations)
         apply_transform(scan, result.matrix @ np.array(scan.matrix_world))  # rigid
         after = world_vertices(scan)
         moved = float(np.median(np.linalg.norm(after - before, axis=1)))

@@ -348,6 +348,38 @@ def test_slivers_and_flipped_triangles_by_hand():
     np.testing.assert_array_equal(ad.flipped_triangles(v[:3], tilted, t[:1]), [False])
 
 
+def test_a_triangle_turned_near_a_right_angle_counts_as_flipped_for_the_guard():
+    """The fold guard holds a triangle back from turning within FLIP_MARGIN (a cosine of
+    0.05) of 90 degrees, so that storing the face in float32 cannot take one over: turned
+    88.5 degrees about its first edge it goes half way, turned 86 degrees all the way."""
+    ad = core.adaptation
+    assert ad.FLIP_MARGIN == 0.05
+    x0 = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    tris = np.array([[0, 1, 2]])
+    topo = core.prisms.topology(tris, 3)
+    fronts = core.prisms.fan_fronts(x0, tris)[0]
+    for degrees, share in ((88.5, 0.5), (86.0, 1.0)):
+        new = x0.copy()
+        a = np.radians(degrees)
+        new[2] = [0.0, np.cos(a), np.sin(a)]
+        got = ad._unfolded(x0, x0, new, tris, topo, np.zeros(1, bool), fronts)
+        np.testing.assert_array_equal(got, x0 + share * (new - x0))
+    # the cosines by hand: 3/5, a flat triangle -1, the scale of either side no matter
+    after = np.array([[0, 0, 0], [1, 0, 0], [0, 3, 4], [0, 0, 0], [2, 0, 0], [4, 0, 0]], float)
+    both = np.array([[0, 1, 2], [3, 4, 5]])
+    np.testing.assert_allclose(ad.turn_cosines(np.r_[x0, 7 * x0], after, both), [0.6, -1.0],
+                               rtol=1e-15)
+    # a face already turned past the margin (an earlier round's) may turn back, not on
+    x = x0.copy()
+    x[2] = [0.0, np.cos(np.radians(88.5)), np.sin(np.radians(88.5))]
+    for degrees, share in ((89.5, 0.0), (80.0, 1.0)):
+        new = x0.copy()
+        a = np.radians(degrees)
+        new[2] = [0.0, np.cos(a), np.sin(a)]
+        got = ad._unfolded(x0, x, new, tris, topo, np.zeros(1, bool), fronts)
+        np.testing.assert_allclose(got, x + share * (new - x), atol=1e-15)
+
+
 def test_a_step_that_would_flip_or_squash_goes_part_of_the_way():
     """One triangle, its third corner asked to cross the first edge (mirrored, every edge
     its length): halved, it would sit on the first corner; a quarter of the way, its edge

@@ -291,6 +291,143 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     assert s.tissue_report.startswith("0 of 898 prisms inverted")
 
 
+def _read_ascii_ply(path):
+    """(vertices, (K, 3) colours 0-1, triangles) of the synthetic scan's ascii PLY."""
+    lines = path.read_text().splitlines()
+    n_v = int(next(x for x in lines if x.startswith("element vertex")).split()[-1])
+    body = lines[lines.index("end_header") + 1:]
+    vert = np.array([x.split() for x in body[:n_v]], np.float64)
+    tris = np.array([x.split()[1:] for x in body[n_v:]], np.int64)
+    return vert[:, :3], vert[:, 3:] / 255.0, tris
+
+
+def _random_turn(rng, degrees):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = np.radians(degrees)
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+
+
+@pytest.mark.slow
+@needs_siemens
+def test_a_partial_scan_in_a_random_pose_covers_only_where_it_is(bpy_scene, siemens_face,
+                                                               tmp_path):
+    """Issue 19 on part of a face: the upper face only (no mouth, no chin), a hole at each
+    eye, in millimetres, turned 35 degrees about a random axis 1.3 m off. Truth from the
+    file itself: its vertices taken back to the CT, its colours as written. A face vertex
+    is covered when the CT skin under it is on the scan (within 0.3 mm, 2 mm inside its
+    edges), uncovered when the scan is 3 mm or more from that skin point."""
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+    from scipy.spatial import cKDTree
+
+    bpy = bpy_scene
+    s = open_blend(bpy, siemens_face)
+    m = md()
+    rng = np.random.default_rng(19)
+    to_scanner = np.eye(4)
+    to_scanner[:3, :3] = _random_turn(rng, 35.0)
+    to_scanner[:3, 3] = rng.normal(size=3) / np.sqrt(3) * 1.3
+    path = synthetic_scan.make_scan(ft, m.world_vertices(s.ct_skin),
+                                    m.mesh_triangles(s.ct_skin.data), tmp_path / "part", "ply",
+                                    to_scanner=to_scanner, upper_only=True, eye_holes=0.012)
+    file_v, file_rgb, file_t = _read_ascii_ply(path)
+    back = np.linalg.inv(to_scanner)
+    true_v = file_v / 1000 @ back[:3, :3].T + back[:3, 3]
+    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    assert ": mm)" in s.scan_report
+    assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
+    print(s.scan_report)
+    assert "global search" in s.scan_report
+    # the scan where it belongs: each imported vertex at its file vertex taken back
+    d_scan, _i = cKDTree(true_v).query(m.world_vertices(s.scan))
+    print(f"partial scan: {np.median(d_scan) / MM:.4f} mm median, "
+          f"{np.percentile(d_scan, 95) / MM:.4f} mm 95% from its true place")
+    # measured 0.0107 / 0.0156 mm (the goal 0.3 / 0.6)
+    assert np.median(d_scan) < 0.014 * MM and np.percentile(d_scan, 95) < 0.02 * MM
+
+    before = face_state(s.face)
+    assert bpy.ops.facetissue.refine_icp(target='SCAN') == {'FINISHED'}
+    assert bpy.ops.facetissue.adapt_face(target='SCAN') == {'FINISHED'}
+    print(s.adapt_report)
+    assert bpy.ops.facetissue.transfer_reflectance(resolution=1024) == {'FINISHED'}
+    print(s.reflectance_report)
+    loops, starts, uv, groups = before
+    np.testing.assert_array_equal(polygons(s.face.data)[0], loops)
+    np.testing.assert_array_equal(polygons(s.face.data)[1], starts)
+    np.testing.assert_array_equal(m.uv_array(s.face.data), uv)
+    shape = fit_metrics(s.face, s.ct_skin)
+    assert shape["flipped"] == 0 and shape["edges_in_range"] >= 0.99
+
+    scan_tree = BVHTree.FromPolygons(true_v.tolist(), file_t.tolist())
+    skin_tree = BVHTree.FromPolygons(m.world_vertices(s.ct_skin).tolist(),
+                                     m.mesh_triangles(s.ct_skin.data).tolist())
+    edges = np.sort(np.concatenate([file_t[:, [0, 1]], file_t[:, [1, 2]], file_t[:, [2, 0]]]),
+                    axis=1)
+    e, counts = np.unique(edges, axis=0, return_counts=True)
+    rim = e[counts == 1]
+    t = np.linspace(0.0, 1.0, 9)[:, None, None]
+    rim_points = (true_v[rim[:, 0]] * (1 - t) + true_v[rim[:, 1]] * t).reshape(-1, 3)
+    rim_tree = cKDTree(rim_points)
+    fw = m.world_vertices(s.face).astype(np.float64)
+    inner = np.flatnonzero(core("adaptation").inner_vertices(m.mesh_triangles(s.face.data),
+                                                             len(fw)))
+    covered, uncovered, to_scan, to_skin, colour_truth = [], [], [], [], []
+    for i in inner:
+        skin_point = skin_tree.find_nearest(Vector(fw[i]))[0]
+        on_scan, _n, _tri, off_scan = scan_tree.find_nearest(skin_point)
+        inside = rim_tree.query(np.array(on_scan))[0] > 2 * MM
+        covered.append(off_scan < 0.3 * MM and inside)
+        uncovered.append(off_scan >= 3 * MM)
+        loc, _n, tri, dist = scan_tree.find_nearest(Vector(fw[i]))
+        to_scan.append(dist)
+        to_skin.append((skin_point - Vector(fw[i])).length)
+        a, b, c = true_v[file_t[tri]]
+        w = np.linalg.lstsq(np.stack([b - a, c - a], 1), np.array(loc) - a, rcond=None)[0]
+        colour_truth.append(file_rgb[file_t[tri]].T @ np.array([1 - w.sum(), *w]))
+    covered, uncovered = np.array(covered), np.array(uncovered)
+    to_scan, to_skin = np.array(to_scan), np.array(to_skin)
+    print(f"face vertices: {covered.sum()} covered, {uncovered.sum()} uncovered of {len(inner)}")
+    # measured 231 and 155: the mouth, the chin and the eyes are not on the scan
+    assert abs(covered.sum() - 231) <= 12 and abs(uncovered.sum() - 155) <= 12
+    fit_in, fit_out = to_scan[covered], to_skin[uncovered]
+    print(f"covered: {np.median(fit_in) / MM:.3f} / {np.percentile(fit_in, 95) / MM:.3f} mm "
+          f"from the scan; uncovered: {np.median(fit_out) / MM:.3f} / "
+          f"{np.percentile(fit_out, 95) / MM:.3f} mm from the CT skin (median / 95%)")
+    # measured 0.020 / 0.080 and 0.053 / 1.753 mm (the goals 0.3 / 1.0 covered, 1.0 / 3.0
+    # uncovered); a triangle at the inner lower lip turned 90 degrees and flipped in
+    # float32 until the fold guard kept a margin (FLIP_MARGIN)
+    assert np.median(fit_in) < 0.025 * MM and np.percentile(fit_in, 95) < 0.1 * MM
+    assert np.median(fit_out) < 0.065 * MM and np.percentile(fit_out, 95) < 1.9 * MM
+
+    cov_attr = s.face.data.attributes["ft_reflectance_coverage"]
+    values = np.empty(len(fw), np.float32)
+    cov_attr.data.foreach_get("value", values)
+    values = values[inner]
+    right_in, right_out = (values[covered] == 1).mean(), (values[uncovered] == 0).mean()
+    print(f"ft_reflectance_coverage right on {right_in:.1%} of covered, {right_out:.1%} of "
+          "uncovered vertices")
+    assert right_in >= 0.98 and right_out >= 0.98  # measured 100% and 100% (the goal 90%)
+
+    image = bpy.data.images["FT Reflectance"]
+    px = np.empty(1024 * 1024 * 4, np.float32)
+    image.pixels.foreach_get(px)
+    px = px.reshape(1024, 1024, 4)[..., :3]  # a byte image: sRGB, as the file's colours
+    me = s.face.data
+    corner_vertex = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", corner_vertex)
+    vertex_uv = np.zeros((len(me.vertices), 2))
+    vertex_uv[corner_vertex] = m.uv_array(me)
+    texel = np.clip((vertex_uv[inner] * 1024).astype(int), 0, 1023)
+    got = px[texel[:, 1], texel[:, 0]]
+    error = np.abs(got - np.array(colour_truth)).max(axis=1)[covered]
+    print(f"colour where covered: max channel error median {np.median(error):.4f}, "
+          f"95% {np.percentile(error, 95):.4f}")
+    # measured 0.0016 / 0.0026 (the goal: a median of 0.03)
+    assert np.median(error) < 0.002 and np.percentile(error, 95) < 0.0035
+
+
 @needs_siemens
 def test_a_ply_scan_in_the_cts_frame_stays_and_gives_its_vertex_colours(bpy_scene, siemens_face,
                                                                         tmp_path):
@@ -448,7 +585,7 @@ def test_scans_in_every_format_keep_their_colour_and_units(bpy_scene, tmp_path):
 # LOCAL crowds pillars, the widest; the same tissue then gives the same expression within
 # 0.05 mm). The pins are the spans with a margin, the same on both platforms.
 SIEMENS_EXPRESSIONS = {"smile": (7.29, 9.39), "up": (6.80, 8.66), "brows": (3.30, 3.66),
-                       "frown": (-8.68, -6.81), "pucker": (1.85, 2.33)}
+                       "frown": (-9.03, -6.81), "pucker": (1.85, 2.40)}
 
 
 @pytest.mark.slow

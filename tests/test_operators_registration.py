@@ -335,6 +335,46 @@ def test_a_binary_ply_in_metres_y_up_turned_with_a_hole_and_a_loose_piece(head_s
     assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0035e-3
 
 
+def test_a_scan_registers_from_pairs_in_a_csv(head_scene, tmp_path):
+    """Issue 19: with 3 or more pairs (scan points as imported, CT points in mm) the
+    registration starts from their fit, not from a search. Truth: the pose drawn. Too few
+    pairs, or a file without the scan's columns, are refused and nothing moves."""
+    import scan_cases as sc
+
+    bpy, md = head_scene
+    v, f = sc.face_scan(160, 80, upper_only=True)
+    pose = sc.random_pose(np.random.default_rng(31))
+    q = sc.apply(pose, v) * 1000  # the file in mm; Blender's PLY importer keeps its axes
+    path = tmp_path / "scan.ply"
+    write_binary_ply(path, q, f, np.full((len(v), 3), 180))
+    assert bpy.ops.facetissue.import_scan(filepath=str(path)) == {'FINISHED'}
+    s = bpy.context.scene.facetissue
+    picks = np.linspace(0, len(v) - 1, 4).astype(int)
+    local = md.mesh_vertices(s.scan.data).astype(np.float64)
+    # picked by hand, as an artist clicks: the scan's vertex, the skin 0.5 mm off
+    ct_mm = v[picks] * 1000 + [0.3, -0.4, 0.0]
+    rows = ["scan_x,scan_y,scan_z,ct_x,ct_y,ct_z"] + [
+        ",".join(f"{c:.6f}" for c in (*local[i], *ct_mm[k])) for k, i in enumerate(picks)]
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("\n".join(rows) + "\n")
+    before = np.array(s.scan.matrix_world)
+    for bad, match in ((rows[:3], "2 landmark pairs, at least 3"),
+                       ([rows[0].replace("scan_", "face_")] + rows[1:], "columns scan_x")):
+        wrong = tmp_path / "wrong.csv"
+        wrong.write_text("\n".join(bad) + "\n")
+        with pytest.raises(RuntimeError, match=match):
+            bpy.ops.facetissue.register_scan(pairs_file=str(wrong))
+        np.testing.assert_array_equal(np.array(s.scan.matrix_world), before)
+    assert bpy.ops.facetissue.register_scan(pairs_file=str(pairs)) == {'FINISHED'}
+    print(s.scan_report)
+    assert "from 4 pairs" in s.scan_report
+    err = np.linalg.norm(md.world_vertices(s.scan) - v, axis=1)
+    print(f"from pairs: error median {np.median(err) * 1000:.4f}, 95% "
+          f"{np.percentile(err, 95) * 1000:.4f} mm")
+    # measured 0.0032 / 0.0046 mm (the goal 0.3 / 0.6)
+    assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3
+
+
 @pytest.mark.slow  # measured 5.5 s (49 s before the search was sped up): it all runs
 def test_a_sphere_is_refused_and_nothing_moves(head_scene, tmp_path):
     import scan_cases as sc

@@ -168,6 +168,18 @@ def test_the_series_flag_picks_the_series(bpy_scene, phantom_dicom, face_obj, tm
     assert code == 1 and not (tmp_path / "x.blend").exists()
 
 
+def test_scan_landmarks_need_a_scan(bpy_scene, face_obj, tmp_path, capsys):
+    path, _obj, _lps = face_obj
+    args = pipeline().parser().parse_args(["run", "--ct", "a", "--face", "f", "--out", "o",
+                                           "--scan", "s.ply", "--scan-landmarks", "p.csv"])
+    assert args.scan_landmarks == "p.csv"
+    code = pipeline().main(["run", "--ct", str(tmp_path), "--face", str(path), "--out",
+                            str(tmp_path / "x.blend"), "--scan-landmarks", str(path)])
+    assert code == 1 and not (tmp_path / "x.blend").exists()
+    assert "--scan-landmarks pairs the scan with the CT: give --scan" in \
+        "".join(capsys.readouterr())
+
+
 def test_bad_landmark_file(tmp_path):
     bad = tmp_path / "pairs.csv"
     bad.write_text("a,b\n1,2\n")

@@ -697,6 +697,27 @@ def test_a_scan_in_place_stays_and_a_noisy_one_is_refused_with_the_figures(head_
         reg.register_scan(v[:9], *head_skin, name="few.ply")
 
 
+def test_the_final_icp_takes_the_rounds_asked(head_skin, monkeypatch):
+    """``iterations`` is the final ICP's rounds on the scan (the operator's Iterations)."""
+    import scan_cases as sc
+
+    reg = core.registration
+    v, _f = sc.face_scan(120, 60, upper_only=True)
+    calls = []
+    original = reg.refine_icp
+
+    def recording(points, matrix, nearest, mode="RIGID", iterations=50, trim=0.2,
+                  tolerance=1e-7):
+        calls.append((len(points), iterations, trim))
+        return original(points, matrix, nearest, mode, iterations, trim, tolerance)
+
+    monkeypatch.setattr(reg, "refine_icp", recording)
+    for rounds in (7, 30):
+        reg.register_scan(v, *head_skin, name="scan.ply", iterations=rounds)
+    few = min(1000, len(v))
+    assert calls == [(few, 20, 0.3), (len(v), 7, 0.2), (few, 20, 0.3), (len(v), 30, 0.2)]
+
+
 def test_the_annotations_resolve():
     assert_annotations_resolve(core.registration)
 

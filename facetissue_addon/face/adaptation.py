@@ -181,12 +181,30 @@ def flipped_triangles(before: np.ndarray, after: np.ndarray, triangles: np.ndarr
     return flipped & ~slivers(before, triangles) if skip_slivers else flipped
 
 
+def turn_cosines(before: np.ndarray, after: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(F,) the cosine of the angle each triangle's normal turned through; -1 for a
+    triangle with no area on either side (it has no orientation left)."""
+    def normals(v):
+        p = v[triangles]
+        return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+
+    a, b = normals(before), normals(after)
+    size = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return np.divide(np.einsum("ij,ij->i", a, b), size, out=np.full(len(size), -1.0),
+                     where=size > 0)
+
+
 EDGE_RANGE = (0.5, 2.0)  # an adapted edge stays within this of its generic length
 FAN_FRONT = 0.05  # cosine: a vertex keeps a pillar direction this far in front of its fan
+# cosine: the fold guard holds a triangle back from turning past 87 degrees (or further
+# than it already had), so that the face stored in float32 cannot take it over 90
+FLIP_MARGIN = 0.05
 
 
 def _unfolded(x0, x, new, tris, topo, thin, generic_fronts, rounds: int = 10):
-    """``new``, but where it would flip a triangle, fold a vertex's fan (leave less than
+    """``new``, but where it would flip a triangle (turn it within FLIP_MARGIN of 90
+    degrees, unless ``x`` had it turned that far already and it turns back), fold a
+    vertex's fan (leave less than
     FAN_FRONT between the best pillar direction and the most nearly edge-on of its
     triangles, where the generic face had twice that) or squash or stretch an edge beyond
     EDGE_RANGE of the generic face's, the vertices around only part way from ``x``
@@ -202,13 +220,15 @@ def _unfolded(x0, x, new, tris, topo, thin, generic_fronts, rounds: int = 10):
     front = np.minimum(held, margin) - 1e-9
     fan_check = guarded.copy()
     folds = np.zeros(len(x), bool)
+    turned = turn_cosines(x0, x, tris)
     tri_ok, edge_ok = np.ones(len(tris), bool), np.ones(len(edges), bool)
     tri_check, edge_check = np.ones(len(tris), bool), np.ones(len(edges), bool)
     for k in range(rounds + len(x)):
         candidate = x + t[:, None] * (new - x)
         # only what a changed step can have changed is looked at again
         tc, ec = np.flatnonzero(tri_check), np.flatnonzero(edge_check)
-        tri_ok[tc] = ~(flipped_triangles(x0, candidate, tris[tc]) & ~thin[tc])
+        turn = turn_cosines(x0, candidate, tris[tc])
+        tri_ok[tc] = thin[tc] | (turn > FLIP_MARGIN) | ((turn >= turned[tc]) & (turn > 0))
         ratio = edge_ratios(x0, candidate, edges[ec])
         edge_ok[ec] = (ratio >= EDGE_RANGE[0]) & (ratio <= EDGE_RANGE[1])
         near = np.zeros(len(x), bool)
@@ -379,10 +399,11 @@ def adapt(vertices: np.ndarray, triangles: np.ndarray, nearest: Nearest,
             else:  # the matches changed a little: the stage's factorisation preconditions
                 new = _pcg_solve(system.tocsr(), rhs, factored[1], x)
             new[loose] = x0[loose]  # exactly, not to the solver's round-off
-            # A round may fold a thin part (the lips' slit, an eyelid) over itself: there
-            # the vertices go only part of the way.
-            new = _unfolded(x0, x, new, tris, topo, thin, generic_fronts)
             new, held = bounded_drift(x0, new, ok, edges)
+            # A round may fold a thin part (the lips' slit, an eyelid) over itself: there
+            # the vertices go only part of the way. Last, so that nothing after it (the
+            # drift bound pulls vertices back) can fold what it left unfolded.
+            new = _unfolded(x0, x, new, tris, topo, thin, generic_fronts)
             step = float(np.abs(new - x).max())
             x = new
             rounds += 1

@@ -139,20 +139,22 @@ def sites(groups: dict[str, tuple[np.ndarray, np.ndarray]], vertices: np.ndarray
         + ") nor MediaPipe's canonical topology: add the groups in Object Data > Vertex Groups")
 
 
-def read_pairs(path: str) -> tuple[np.ndarray, np.ndarray]:
-    """Landmark pairs from a CSV with the header ``face_x,face_y,face_z,ct_x,ct_y,ct_z``:
-    (face points in the face file's coordinates, CT points in patient millimetres)."""
+def read_pairs(path: str, source: str = "face") -> tuple[np.ndarray, np.ndarray]:
+    """Landmark pairs from a CSV with the header ``face_x,face_y,face_z,ct_x,ct_y,ct_z``
+    (``scan_x`` ... for a scan's, ``source="scan"``): (points in the face's or the scan's
+    mesh coordinates, as imported, CT points in patient millimetres)."""
+    columns = ", ".join(f"{source}_{a}" for a in "xyz")
     try:
         with open(path, newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
-        face = np.array([[float(r[f"face_{a}"]) for a in "xyz"] for r in rows])
+        points = np.array([[float(r[f"{source}_{a}"]) for a in "xyz"] for r in rows])
         ct = np.array([[float(r[f"ct_{a}"]) for a in "xyz"] for r in rows])
     except (OSError, KeyError, ValueError, TypeError) as e:
-        raise FaceTissueError(f"{path}: not a landmark file with columns face_x, face_y, "
-                              f"face_z, ct_x, ct_y, ct_z ({e})") from e
+        raise FaceTissueError(f"{path}: not a landmark file with columns {columns}, ct_x, "
+                              f"ct_y, ct_z ({e})") from e
     if len(rows) < 3:
         raise FaceTissueError(f"{path}: {len(rows)} landmark pairs, at least 3 are needed")
-    return face.reshape(-1, 3), ct.reshape(-1, 3)
+    return points.reshape(-1, 3), ct.reshape(-1, 3)
 
 
 @dataclass

@@ -492,7 +492,7 @@ def overlap_share(points: np.ndarray, nearest: Nearest, gate: float = OVERLAP_GA
 def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.ndarray,
                   name: str = "the scan", pairs: tuple[np.ndarray, np.ndarray] | None = None,
                   exact: Nearest | None = None, keep_top: int = 16,
-                  trim: float = 0.3) -> ScanRegistration:
+                  trim: float = 0.3, iterations: int = 30) -> ScanRegistration:
     """The rigid pose of a scan (world points, metres) on the CT skin, from any start.
 
     With 3 or more pairs (scan points, skin points) they give the start. Else, when the
@@ -500,10 +500,10 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     scan: every start of ``candidate_poses`` scored by the truncated mean distance of 200
     of its points (read from ``distance_field``), the best ``keep_top`` (one per skin
     point) refined by a short trimmed ICP on 300, the best 3 of those and the centred
-    guess by a longer one on 1000; the final ICP on the scan itself (up to 20,000 of its
-    points). Trimmed (``trim``) throughout: a scan covers part of the skin and holds
-    parts (hair, neck, clothes) the CT may not. Raises FaceTissueError naming ``name``
-    when no pose puts most of the scan on the skin.
+    guess by a longer one on 1000; the final ICP (``iterations`` rounds at most) on the
+    scan itself (up to 20,000 of its points). Trimmed (``trim``) throughout: a scan covers
+    part of the skin and holds parts (hair, neck, clothes) the CT may not. Raises
+    FaceTissueError naming ``name`` when no pose puts most of the scan on the skin.
     """
     scan = np.asarray(scan, np.float64)
     sv = np.asarray(skin_vertices, np.float64)
@@ -556,7 +556,8 @@ def register_scan(scan: np.ndarray, skin_vertices: np.ndarray, skin_faces: np.nd
     ranks = [truncated_distance(few, r.matrix, coarse, 0.001) for r in results]
     won = int(np.argmin(ranks))
     best = results[won]
-    final = refine_icp(body, best.matrix, final_nearest, "RIGID", iterations=30, trim=0.2)
+    final = refine_icp(body, best.matrix, final_nearest, "RIGID", iterations=iterations,
+                       trim=0.2)
     m = final.matrix
     moved = body @ m[:3, :3].T + m[:3, 3]
     out = ScanRegistration(m, surface_rms(moved, final_nearest, 0.2),
