@@ -50,8 +50,13 @@ def test_import_finds_the_phantoms_skin_and_bone(coarse):
     assert len(bone) > 2000 and away.mean() > 0.95
     assert np.median(d) == pytest.approx((0.5 - 260 / 760) * ramp, abs=0.1e-3)
     assert np.percentile(d, 99) < 1.5e-3
-    # the skin is the outer surface alone: nothing inside it near the skull
+    # the skin is the outer surface alone (the sinus's enclosed air filled, nothing near
+    # the skull); the bone is every surface (none filled: the skull's inside too)
     assert ph.outer_skull_distance(skin).min() > 4e-3
+    assert result.skin.stats["enclosed_air_voxels_filled"] > 0
+    assert result.bone.stats["enclosed_air_voxels_filled"] == 0
+    inner = ph.skull_distance(bone) < ph.outer_skull_distance(bone) - 1e-6
+    assert inner.mean() > 0.3
     assert 0 < result.seconds < 120
     # the progress: levels at a quarter, the body, then bone to 5..50% and skin to 50..100%
     # of the surfaces' three quarters, the summary at the end

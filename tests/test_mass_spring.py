@@ -219,7 +219,8 @@ def gershgorin_dt_and_damping(ms, factor, kv, safety=0.5, ratio=0.05):
 
 @pytest.mark.parametrize("kw", [dict(volume_constant=0.0, biphasic_factor=1.0), dict(),
                                 dict(volume_constant=5e3, biphasic_factor=2.5, safety=0.3,
-                                     damping_ratio=0.2)])
+                                     damping_ratio=0.2),
+                                dict(volume_constant=0.75)])  # a feeble k_v still counts
 def test_one_prism_time_step_and_damping_by_hand(kw):
     msm = core.mass_spring
     ms = msm.build(one_prism(), params(**kw))
