@@ -142,7 +142,8 @@ def test_features_sit_where_the_description_says():
                                              (-10, 0, 0), (0, 0, -120))),
                                [-3.5, -3.5, -9, 53, 40], atol=2e-3)
     assert ph.bone_sd(at(left))[0] > 0 and ph.bone_sd(at(ph.nasal_centre))[0] > 0  # holes
-    s = np.array(ph.sinus_centre)
+    s = np.array([0.0, -86.0, -40.0])  # the sinus, in the facial tissue
+    assert ph.sinus_centre == tuple(s) and (ph.skin_centre, ph.skin_radii) == (CENTRE, RADII)
     np.testing.assert_allclose(ph.airway_sd(at(s, s + (0, 0, -20), s + (0, 0, 10),
                                                s + (0, 4.5, -20))), [-5, -2.5, 5, 2], atol=1e-4)
     np.testing.assert_allclose(ph.couch_sd(at((0, 116, 0), (0, 100, 0), (0, 125, 0))),
@@ -224,7 +225,7 @@ def test_the_noise_is_gaussian_at_its_level():
 def test_the_truths_in_metres():
     ph = core.phantom.HeadPhantom()
     mm = 1e-3
-    c = np.array(ph.skin_centre)
+    c = np.array(CENTRE)
     # 5 mm outside the skin on its z axis, 3 mm inside on its x axis
     pts = np.array([c + (0, 0, 92 + 5), c + (80 - 3, 0, 0)]) * mm
     np.testing.assert_allclose(ph.skin_distance(pts), [5 * mm, 3 * mm], rtol=1e-9)
@@ -237,6 +238,11 @@ def test_the_truths_in_metres():
     t = ph.tissue_thickness(skin_x, np.array([[-1.0, 0, 0]]))
     assert t[0] == pytest.approx((80 - 70 * np.sqrt(1 - (4 / 88) ** 2 - (2 / 80) ** 2)) * mm,
                                  rel=1e-12)
+    # the tissue over the skull: 8 mm at the back, about 16 mm over the face
+    back, front = np.array([[0.0, 96.0, -2.0], [0.0, -104.0, -2.0]]) * mm
+    down = np.sqrt(1 - (2 / 80) ** 2)  # the skull's outer ellipsoid at z = -2 mm
+    t = ph.tissue_thickness(np.array([back, front]), np.array([[0, -1.0, 0], [0, 1.0, 0]]))
+    np.testing.assert_allclose(t, [(96 - 88 * down) * mm, (104 - 88 * down) * mm], rtol=1e-12)
     # features: near an orbit, the marker and the airway; not on the back of the head
     near = ph.near_features(np.array([ph.orbit_centres[0], ph.marker_centre,
                                       ph.sinus_centre, (0.0, 88.0, 0.0)]) * mm)
@@ -276,8 +282,8 @@ def test_a_dicom_series_read_back(tmp_path):
         truth = np.clip(hu[k].astype(int), -1024, 3071)
         np.testing.assert_array_equal(ds.pixel_array.astype(int) - 1024, truth)
         assert str(ds.PatientName) == "FaceTissue^Phantom"
-    # the file names do not follow the slices (a permutation by a fixed seed)
-    assert [p.rsplit("/", 1)[1] for p in paths] != names
+    # the file names do not follow the slices (a permutation by a fixed seed, as measured)
+    assert [p.rsplit("/", 1)[1][2:6] for p in paths] == ["0004", "0000", "0001", "0002", "0003"]
 
 
 def test_ellipsoid_meshes_are_closed_outward_and_on_it():
