@@ -93,9 +93,11 @@ def test_import_reads_a_file_first(coarse, tmp_path):
 
     _ph, vol = coarse
     path = tmp_path / "head.nrrd"
-    nrrd.write(str(path), vol.hu, {"spacings": [SPACING] * 3}, index_order="C")
+    # the header says 0.5 mm (a head 2.5 cm tall): read on its own grid, not a coarser one
+    nrrd.write(str(path), vol.hu, {"spacings": [0.5] * 3}, index_order="C")
     result, seen = run_with_progress(core.ct_import.import_ct(str(path), target_faces=0))
     assert result.volume.hu.shape == vol.hu.shape
+    np.testing.assert_allclose(result.volume.spacing_mm, [0.5] * 3)
     # reading takes the first quarter
     assert seen[0].fraction == 0.0 and seen[0].message == "reading head.nrrd"
     reading = [p for p in seen if p.message == result.volume.summary()]

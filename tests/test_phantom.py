@@ -148,6 +148,10 @@ def test_features_sit_where_the_description_says():
                                                s + (0, 4.5, -20))), [-5, -2.5, 5, 2], atol=1e-4)
     np.testing.assert_allclose(ph.couch_sd(at((0, 116, 0), (0, 100, 0), (0, 125, 0))),
                                [-4, 12, 5], atol=1e-5)
+    # a sinus off the midline: its channel follows it
+    aside = core.phantom.HeadPhantom(sinus_centre=(10.0, -80.0, -40.0))
+    np.testing.assert_allclose(aside.airway_sd(at((10, -80, -60), (13, -84, -60), (10, -80, -40))),
+                               [-2.5, 2.5, -5], atol=1e-4)
 
 
 @pytest.fixture(scope="module")
@@ -251,6 +255,10 @@ def test_the_truths_in_metres():
     out = np.array([[ph.marker_centre[0] + 9 + 3, 0.0, 25.0]]) * mm
     assert ph.near_features(out).tolist() == [True]
     assert ph.near_features(out, margin_mm=2.0).tolist() == [False]
+    # exactly the margin from the nasal hole (16 mm above its centre, radius 12): not near
+    nasal = np.array(ph.nasal_centre)
+    edge = np.array([nasal + (0, 0, 16.0), nasal + (0, 0, 15.99)]) * mm
+    assert ph.near_features(edge).tolist() == [False, True]
 
 
 def test_a_dicom_series_read_back(tmp_path):
