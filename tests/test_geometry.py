@@ -57,19 +57,29 @@ def test_barycentrics_of_tiny_triangles_about_the_guard():
     np.testing.assert_array_equal(g.barycentric(np.array([[1.0, 2.0, 3.0]]), same), [[1, 0, 0]])
 
 
-def point_triangle(p, c):
-    """(distance, inside) from p to triangle c (3, 3), brute force: the plane's projection
-    if it falls inside, else the nearest of the three edges' closest points."""
-    n = normal(c)
-    q = p - np.dot(p - c[0], n) * n
-    vw = np.linalg.lstsq(np.stack([c[1] - c[0], c[2] - c[0]], 1), q - c[0], rcond=None)[0]
-    if vw.min() >= 0 and vw.sum() <= 1:
-        return np.linalg.norm(q - p), True
+def point_triangles(p, c):
+    """(distance, inside) from p to each triangle c (T, 3, 3), brute force: the plane's
+    projection where it falls inside, else the nearest of the three edges' closest points."""
+    e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+    n = np.cross(e1, e2)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = np.einsum("ij,ij->i", p - c[:, 0], n)
+    q = p - h[:, None] * n
+    # q - c0 = v e1 + w e2: the 2 x 2 normal equations
+    g = np.stack([np.stack([np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e1, e2)], 1),
+                  np.stack([np.einsum("ij,ij->i", e1, e2), np.einsum("ij,ij->i", e2, e2)], 1)], 1)
+    rhs = np.stack([np.einsum("ij,ij->i", q - c[:, 0], e1), np.einsum("ij,ij->i", q - c[:, 0], e2)],
+                   1)
+    vw = np.linalg.solve(g, rhs[..., None])[..., 0]
+    inside = (vw.min(axis=1) >= 0) & (vw.sum(axis=1) <= 1)
     edges = []
-    for a, b in ((c[0], c[1]), (c[1], c[2]), (c[2], c[0])):
-        s = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
-        edges.append(np.linalg.norm(a + s * (b - a) - p))
-    return min(edges), False
+    for a, b in ((c[:, 0], c[:, 1]), (c[:, 1], c[:, 2]), (c[:, 2], c[:, 0])):
+        s = np.clip(np.einsum("ij,ij->i", p - a, b - a) / np.einsum("ij,ij->i", b - a, b - a),
+                    0, 1)
+        edges.append(np.linalg.norm(a + s[:, None] * (b - a) - p, axis=1))
+    d = np.where(inside, np.abs(h), np.min(edges, axis=0))
+    k = int(np.argmin(d))
+    return d[k], bool(inside[k])
 
 
 def test_closest_on_mesh_matches_brute_force_on_a_bumpy_patch():
@@ -81,7 +91,7 @@ def test_closest_on_mesh_matches_brute_force_on_a_bumpy_patch():
     xy = rng.uniform(-0.9, 0.9, (60, 2))
     points = np.column_stack([xy, 0.2 * np.sin(2 * xy[:, 0]) * np.cos(3 * xy[:, 1])
                               + rng.uniform(-0.03, 0.03, 60)])
-    truth = [min(point_triangle(p, v[t]) for t in tris) for p in points]
+    truth = [point_triangles(p, v[tris]) for p in points]
     d_true = np.array([d for d, _inside in truth])
     inside = np.array([i for _d, i in truth])
     assert inside.sum() > 40
