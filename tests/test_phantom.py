@@ -86,6 +86,9 @@ def test_ray_crossings_of_spheres_by_hand():
     # far side 4 on; inside, off centre: 1.5
     np.testing.assert_allclose(ph.ray_ellipsoid(o, d, c, r), [8, 2, 10, np.inf, np.inf, 4, 1.5],
                                rtol=1e-14)
+    # a near crossing (t below 1) is the first one
+    near = ph.ray_ellipsoid(np.array([[-2.5, 0, 0]]), np.array([[1.0, 0, 0]]), c, r)
+    assert near.tolist() == [0.5]
     # an ellipsoid: from its centre, each semi-axis; a direction twice as long, half the t
     e = np.array([3.0, 5.0, 7.0])
     dirs = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, 2.0]])
@@ -219,6 +222,8 @@ def test_the_noise_is_gaussian_at_its_level():
     assert np.std(values) == pytest.approx(10.0, abs=0.5)
     # clipped at -1024 (a CT's floor): some noise below it
     assert vol.hu.min() == -1024
+    # the noise as drawn (every pinned figure downstream depends on it)
+    assert vol.hu[0, 0, :6].tolist() == [-1000, -997, -1003, -1009, -1005, -1010]
     # another seed, another noise; the same seed, the same
     again = core.progress.run(core.phantom.HeadPhantom(spacing=(6.0, 6.0, 6.0)).volume())
     np.testing.assert_array_equal(again.hu, vol.hu)
@@ -237,6 +242,10 @@ def test_the_truths_in_metres():
     q = np.array([[68.0, 0, 0], [66.0, 0, 0], [0, 0, 100.0]]) * mm
     np.testing.assert_allclose(ph.skull_distance(q), [2 * mm, 3 * mm, 20 * mm], rtol=1e-9)
     np.testing.assert_allclose(ph.outer_skull_distance(q), [2 * mm, 4 * mm, 20 * mm], rtol=1e-9)
+    # and on +y (the outer 88, the inner 81)
+    q = np.array([[0, 85.0, 0], [0, 83.0, 0]]) * mm
+    np.testing.assert_allclose(ph.skull_distance(q), [3 * mm, 2 * mm], rtol=1e-9)
+    assert ph.bone_sd(np.array([[0, 84.5, 0]], np.float32))[0] == pytest.approx(-3.5, abs=2e-3)
     # tissue thickness: from the skin on +x inward to the outer skull
     skin_x = np.array([[80.0, -4.0, -2.0]]) * mm
     t = ph.tissue_thickness(skin_x, np.array([[-1.0, 0, 0]]))
@@ -290,6 +299,8 @@ def test_a_dicom_series_read_back(tmp_path):
         truth = np.clip(hu[k].astype(int), -1024, 3071)
         np.testing.assert_array_equal(ds.pixel_array.astype(int) - 1024, truth)
         assert str(ds.PatientName) == "FaceTissue^Phantom"
+    # into a folder that is there already
+    assert len(core.progress.run(core.phantom.write_dicom_series(vol, str(tmp_path)))) == 5
     # the file names do not follow the slices (a permutation by a fixed seed, as measured)
     assert [p.rsplit("/", 1)[1][2:6] for p in paths] == ["0004", "0000", "0001", "0002", "0003"]
 
@@ -312,6 +323,7 @@ def test_ellipsoid_meshes_are_closed_outward_and_on_it():
     assert 0.8 * 80 * np.pi < vol < 80 * np.pi
     fine = core.phantom.ellipsoid_mesh((0, 0, 0), (3.0, 4.0, 5.0))
     assert len(fine[0]) == 2 + 127 * 256
-    # the phase turns the longitudes
+    # by default the first longitude is at 0 (y = 0); the phase turns the longitudes
+    assert fine[0][1][1] == 0.0 and fine[0][1][0] > 0
     turned, _t = core.phantom.ellipsoid_mesh((0, 0, 0), (1.0, 1.0, 1.0), 4, 2, phase=0.25)
     assert turned[1].tolist() == pytest.approx([np.cos(0.25), np.sin(0.25), 0.0], abs=1e-12)
