@@ -7,6 +7,7 @@ HU rescaling exact in int16 where it can be, in place.
 
 import io
 import tracemalloc
+import warnings
 
 import numpy as np
 import pytest
@@ -442,3 +443,21 @@ def test_store_hu_rescales_in_place_in_int16(values, intercept):
         tracemalloc.stop()
     assert hu.dtype == np.int16 and hu[2] == 7 + intercept
     assert peak < 1.5 * v.nbytes  # measured 2 MiB, one int16 copy; int32 work takes 10
+
+
+@pytest.mark.parametrize("dtype, values, slope, intercept, want", [
+    (np.uint16, [40000, 40001], 1, -40000, [0, 1]),
+    (np.int32, [-40000, -39999], 1, 40000, [0, 1]),
+    (np.int16, [-11000, -5000], 3, 33000, [0, 18000]),
+    (np.int16, [5000, 11000], -3, 33000, [18000, 0]),
+    (np.int16, [5000, 11000], 3, -33000, [-18000, 0]),
+    (np.int16, [-11000, -5000], -3, -33000, [0, -18000]),
+])
+def test_store_hu_intercept_beyond_int16(dtype, values, slope, intercept, want):
+    """Stored values or their products past int16 go through int32: no int16 of an
+    intercept beyond it (numpy 2 refuses that, numpy 1 warns)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hu = core.volume.store_hu(np.array(values, dtype), slope, intercept)
+    assert hu.dtype == np.int16
+    np.testing.assert_array_equal(hu, want)
