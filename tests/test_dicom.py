@@ -107,6 +107,550 @@ def _mark(name):
     return [NEEDS_IMAGECODECS] if SYNTAXES[name][2] == "imagecodecs" else []
 
 
+# -- the parts, on tiny inputs worked by hand (first: they are quick) ----------------------
+
+def test_annotations_resolve():
+    from conftest import assert_annotations_resolve
+
+    assert_annotations_resolve(core.dicom)
+
+
+def image(z, x=0.0, y=0.0, **kw):
+    """One placed slice: rows along +x (0.25 mm apart), columns along +y (0.5 mm)."""
+    fields = dict(path=f"/scan/s{z:g}.dcm", frame=0, frames=1, series="1.2.3",
+                  description="head", modality="CT", position=np.array([x, y, z], float),
+                  orientation=np.array([1.0, 0, 0, 0, 1.0, 0]), spacing=(0.5, 0.25),
+                  size=(4, 6), slope=1.0, intercept=-1024.0, bits_stored=12, signed=False)
+    fields.update(kw)
+    return core.dicom._Image(**fields)
+
+
+def geometry(series):
+    notes = []
+    stack, proj, affine = core.dicom._geometry(series, notes)
+    return stack, proj, affine, notes
+
+
+def test_image_name_and_series_info():
+    assert image(1).name == "s1.dcm"
+    assert image(1, frame=1, frames=3).name == "s1.dcm frame 2"
+    info = core.dicom.SeriesInfo("1.2", "head", "CT", 40, (4, 6), (0.5, 0.25), 1.25, 2.5,
+                                 "FC01", 3)
+    assert info.is_ct and not core.dicom.SeriesInfo("1", "", "MR", 1, (1, 1), None, None,
+                                                    None, "", 1).is_ct
+    assert info.dimensions() == "6x4x40"
+    assert info.label() == "head: 40 images, 6x4x40"
+    assert info.details() == ("6x4x40, 0.25 x 0.5 mm pixels, 1.25 mm apart, 2.5 mm thick, "
+                              "kernel FC01")
+    bare = core.dicom.SeriesInfo("1", "", "CT", 2, (4, 6), None, None, None, "", 1)
+    assert bare.details() == "6x4x2" and bare.label() == "(no description): 2 images, 6x4x2"
+
+
+def test_header_values():
+    d = core.dicom
+    np.testing.assert_array_equal(d._float_list(["1", "2.5"], 2), [1.0, 2.5])
+    assert d._float_list(["1", "2.5"], 3) is None
+    assert d._float_list(["1", "x"], 2) is None and d._float_list(None, 2) is None
+    assert d._float_list(["1", "inf"], 2) is None
+    assert d._number("3.5") == 3.5 and d._number(b"2") == 2.0
+    assert d._number([4, 5]) == 4.0 and d._number([], 7) == 7
+    assert d._number("x", 7) == 7 and d._number("nan", 7) == 7 and d._number(None) is None
+    assert d._text(None) == "" and d._text(" a ") == "a" and d._text(["A", "B"]) == "A\\B"
+    assert d._text(7) == "7"
+
+
+def _dataset(**attrs):
+    import pydicom
+
+    ds = pydicom.Dataset()
+    for k, v in attrs.items():
+        setattr(ds, k, v)
+    return ds
+
+
+def _one(ds, path="/scan/x.dcm"):
+    return core.dicom._images(path, core.dicom._Header(ds, 0, b""))
+
+
+def test_images_read_from_a_header():
+    ds = _dataset(SeriesInstanceUID="1.2.3", SeriesDescription=" Head ", Modality="CT ",
+                  Rows=4, Columns=6, BitsStored=12, PixelRepresentation=1,
+                  ConvolutionKernel=["FC", "01"], Manufacturer="Acme",
+                  ManufacturerModelName="X1", ImageType=["ORIGINAL", "PRIMARY"],
+                  PixelPaddingValue=-2000, PixelPaddingRangeLimit=-3000,
+                  ImagePositionPatient=[1, 2, 3], ImageOrientationPatient=[1, 0, 0, 0, 1, 0],
+                  PixelSpacing=[0.5, 0.25], RescaleSlope="0", RescaleIntercept="-1000",
+                  RescaleType="hu", SliceThickness="1.25")
+    (img,) = _one(ds)
+    assert (img.series, img.description, img.modality, img.size) == ("1.2.3", "Head", "CT",
+                                                                     (4, 6))
+    assert img.frames == 1 and img.frame == 0 and img.bits_stored == 12 and img.signed
+    assert img.samples == 1 and img.kernel == "FC\\01" and img.stack == ""
+    assert img.maker == "ACME X1 ORIGINAL\\PRIMARY HEAD"
+    assert img.padding == (-3000, -2000)
+    np.testing.assert_array_equal(img.position, [1, 2, 3])
+    np.testing.assert_array_equal(img.orientation, [1, 0, 0, 0, 1, 0])
+    assert img.spacing == (0.5, 0.25) and img.thickness == 1.25
+    assert img.slope == 1.0 and img.intercept == -1000.0 and img.rescale_type == "HU"
+    assert img.native is None  # no transfer syntax: pydicom decodes it
+    # the padding's limit below or above; no limit: the one value
+    ds.PixelPaddingRangeLimit = -1000
+    assert _one(ds)[0].padding == (-2000, -1000)
+    del ds.PixelPaddingRangeLimit
+    assert _one(ds)[0].padding == (-2000, -2000)
+    del ds.PixelPaddingValue
+    assert _one(ds)[0].padding is None
+    # defaults where the header says nothing
+    bare = _dataset(SeriesInstanceUID="9")
+    (img,) = _one(bare)
+    assert img.size == (0, 0) and img.bits_stored == 16 and not img.signed
+    assert img.samples == 1 and img.slope == 1.0 and img.intercept == 0.0
+    assert img.position is None and img.spacing is None and img.thickness is None
+    assert img.modality == "" and img.maker == "   "
+    bare.Rows, bare.Columns = None, 5  # an empty value
+    assert _one(bare)[0].size == (0, 5)
+    bare.Rows, bare.Columns = 3, None
+    assert _one(bare)[0].size == (3, 0)
+    assert _one(_dataset(Modality="CT")) == []  # no series: not an image
+
+
+def test_images_of_a_multi_frame_header():
+    from pydicom.sequence import Sequence
+
+    def group(**seqs):
+        g = _dataset()
+        for name, item in seqs.items():
+            setattr(g, name, Sequence([item]))
+        return g
+
+    per = [group(PlanePositionSequence=_dataset(ImagePositionPatient=[0, 0, z]),
+                 FrameContentSequence=_dataset(StackID=sid),
+                 PixelValueTransformationSequence=_dataset(RescaleSlope="2",
+                                                           RescaleIntercept=str(c)))
+           for z, sid, c in ((5, "1", -1000), (7, "1", -1010), (9, "2", -1020))]
+    per[2].PixelMeasuresSequence = Sequence([_dataset(PixelSpacing=[0.7, 0.6])])
+    shared = group(PixelMeasuresSequence=_dataset(PixelSpacing=[0.5, 0.25],
+                                                  SliceThickness="2"),
+                   PlaneOrientationSequence=_dataset(ImageOrientationPatient=[0, 1, 0, 0, 0,
+                                                                              -1]))
+    ds = _dataset(SeriesInstanceUID="1.2", Modality="CT", NumberOfFrames=3, Rows=4, Columns=6,
+                  ImagePositionPatient=[9, 9, 9], PixelSpacing=[3, 3], RescaleIntercept="5",
+                  SharedFunctionalGroupsSequence=Sequence([shared]),
+                  PerFrameFunctionalGroupsSequence=Sequence(per))
+    imgs = _one(ds, "/scan/multi.dcm")
+    assert [i.frame for i in imgs] == [0, 1, 2] and all(i.frames == 3 for i in imgs)
+    assert [i.name for i in imgs] == ["multi.dcm frame 1", "multi.dcm frame 2",
+                                      "multi.dcm frame 3"]
+    assert [i.position.tolist() for i in imgs] == [[0, 0, 5], [0, 0, 7], [0, 0, 9]]
+    assert [i.spacing for i in imgs] == [(0.5, 0.25), (0.5, 0.25), (0.7, 0.6)]
+    assert [i.intercept for i in imgs] == [-1000, -1010, -1020]
+    assert [i.slope for i in imgs] == [2, 2, 2] and [i.stack for i in imgs] == ["1", "1", "2"]
+    assert all(i.thickness == 2 for i in imgs)
+    np.testing.assert_array_equal(imgs[1].orientation, [0, 1, 0, 0, 0, -1])
+    # without per-frame positions, the top level's one does not place the frames
+    for g in per:
+        del g.PlanePositionSequence
+    assert all(i.position is None for i in _one(ds))
+    # per-frame groups that do not match the frames: the shared ones and the top level
+    ds.NumberOfFrames = 2
+    imgs = _one(ds)
+    assert [i.intercept for i in imgs] == [5, 5] and imgs[0].spacing == (0.5, 0.25)
+
+
+def test_files_dicomdir_and_the_dicom_probe(tmp_path):
+    d = core.dicom
+
+    def dicom_file(p):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"\0" * 128 + b"DICM" + b"\0" * 8)
+
+    def other(p):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"\0" * 140)
+
+    (tmp_path / "a").mkdir()
+    for name in ("DICOMDIR", ".hidden", "x", "sub/y"):
+        other(tmp_path / "a" / name)
+    assert d._list_files(str(tmp_path / "a")) == [str(tmp_path / "a" / "sub" / "y"),
+                                                  str(tmp_path / "a" / "x")]
+    assert d.find_dicomdir(str(tmp_path / "a")) == str(tmp_path / "a" / "DICOMDIR")
+    assert d.find_dicomdir(str(tmp_path / "a" / "DICOMDIR")) == str(tmp_path / "a" / "DICOMDIR")
+    assert d.find_dicomdir(str(tmp_path / "a" / "x")) is None
+    other(tmp_path / "low" / "dicomdir")
+    assert d.find_dicomdir(str(tmp_path / "low")) == str(tmp_path / "low" / "dicomdir")
+    assert d.find_dicomdir(str(tmp_path / "a" / "sub")) is None
+    assert d.looks_like_dicom(str(tmp_path / "a"))  # its DICOMDIR
+    # the 16th file is looked at, the 17th is not
+    for n in (15, 16):
+        f = tmp_path / f"files{n}"
+        for k in range(n):
+            other(f / f"f{k:02d}")
+        dicom_file(f / "z.dcm")
+        assert d.looks_like_dicom(str(f)) == (n == 15)
+    dicom_file(tmp_path / "dot" / ".z.dcm")
+    other(tmp_path / "dot" / "a")
+    assert not d.looks_like_dicom(str(tmp_path / "dot"))
+    # the first 4 subfolders only
+    for k in range(5):
+        other(tmp_path / "subs" / f"s{k}" / "a")
+    dicom_file(tmp_path / "subs" / "s4" / "b")
+    assert not d.looks_like_dicom(str(tmp_path / "subs"))
+    dicom_file(tmp_path / "subs" / "s3" / "b")
+    assert d.looks_like_dicom(str(tmp_path / "subs"))
+    # after 16 files, no more folders
+    for k in range(16):
+        other(tmp_path / "full" / f"f{k:02d}")
+    dicom_file(tmp_path / "full" / "sub" / "b")
+    assert not d.looks_like_dicom(str(tmp_path / "full"))
+    # folders nested 9 deep: the 9th (8 below the top) is looked at, the 10th is not
+    for depth in (8, 9):
+        deep = tmp_path / f"deep{depth}"
+        dicom_file(deep.joinpath(*[f"d{k}" for k in range(depth)], "b"))
+        assert d.looks_like_dicom(str(deep)) == (depth == 8)
+
+
+def test_geometry_sorts_places_and_spaces():
+    stack, proj, affine, notes = geometry([image(9), image(5), image(7)])
+    assert [s.position[2] for s in stack] == [5, 7, 9]
+    np.testing.assert_array_equal(proj, [5, 7, 9])
+    want = np.eye(4)
+    want[:3, 0] = [0, 0, 0.002]  # slice step 2 mm along the normal
+    want[:3, 1] = [0, 0.0005, 0]  # between rows (PixelSpacing[0]) along the columns
+    want[:3, 2] = [0.00025, 0, 0]  # between columns along the rows
+    want[:3, 3] = [0, 0, 0.005]
+    np.testing.assert_allclose(affine, want, rtol=0, atol=1e-15)
+    assert notes == []
+
+
+def test_geometry_leaves_out_what_cannot_be_placed():
+    stack, _p, _a, notes = geometry([image(1), image(3), image(5),
+                                     image(7, position=None), image(9, spacing=None),
+                                     image(11, size=(0, 6))])
+    assert len(stack) == 3
+    assert notes == ["3 image(s) without position, orientation or pixel spacing were left out"]
+    # a multi-frame file: some frames unplaced is fine, all of them is not
+    part = [image(1, path="/scan/m.dcm", frames=2, frame=0),
+            image(2, path="/scan/m.dcm", frames=2, frame=1, position=None), image(3), image(5)]
+    assert len(geometry(part)[0]) == 3
+    whole = [image(1, path="/scan/m.dcm", frames=2, frame=k, position=None) for k in (0, 1)]
+    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan/m\.dcm: a multi-frame file "
+                       r"\(2 frames\) without per-frame positions"):
+        geometry(whole + [image(3), image(5)])
+    with pytest.raises(core.errors.FaceTissueError,
+                       match=r"^/scan: the CT series has 1 usable slice\(s\)"):
+        geometry([image(1), image(3, orientation=None)])
+    with pytest.raises(core.errors.FaceTissueError, match="all slices of the CT series are "
+                       "at one position"):
+        geometry([image(1), image(1, x=1e-4)])
+
+
+def test_geometry_keeps_the_main_stack():
+    mixed = [image(z) for z in (1, 3, 5)] + [image(2, size=(3, 3)), image(4, stack="2")]
+    stack, _p, _a, notes = geometry(mixed)
+    assert [s.position[2] for s in stack] == [1, 3, 5]
+    assert notes == ["mixed image sizes, orientations or stacks in the series: kept the 3 "
+                     "slices of 6x4, left out 1 of 3x3, 1 of 6x4 (stack 2)"]
+    stack, _p, _a, notes = geometry([image(z, stack="A") for z in (1, 3)] + [image(5)])
+    assert notes[0].startswith("mixed image sizes, orientations or stacks in the series: "
+                               "kept the 2 slices of 6x4 (stack A), left out 1 of 6x4")
+    # side by side: the largest stack, found by its place across the slices
+    side = [image(z) for z in (0, 2, 4, 6)] + [image(z, x=50.0) for z in (1, 3)]
+    stack, proj, _a, notes = geometry(side)
+    np.testing.assert_array_equal(proj, [0, 2, 4, 6])
+    assert notes == ["the images lie in 2 stacks side by side: kept the largest (4 slices), "
+                     "left out 2"]
+    # 0.15 mm apart, but on either side of a whole millimetre: still two stacks
+    near = [image(z, x=0.45) for z in (0, 2, 4, 6, 8, 10)] + [image(z, x=0.6) for z in (1, 3)]
+    stack, proj, _a, notes = geometry(near)
+    np.testing.assert_array_equal(proj, [0, 2, 4, 6, 8, 10])
+    assert notes[0].startswith("the images lie in 2 stacks side by side")
+    with pytest.raises(core.errors.FaceTissueError, match=r"do not lie on a line \(off by up "
+                       r"to 0\.\d\d mm\)"):
+        geometry([image(z, x=0.2 if z == 4 else 0.0) for z in (0, 2, 4, 6, 8)])
+
+
+def test_geometry_orientation_duplicates_and_spacing_notes():
+    with pytest.raises(core.errors.FaceTissueError, match=r"ImageOrientationPatient "
+                       r"\[1\.0, 0\.0, 0\.0, 1\.0, 0\.0, 0\.0\] is not two perpendicular"):
+        geometry([image(z, orientation=np.array([1.0, 0, 0, 1, 0, 0])) for z in (1, 3)])
+    # 30 degrees apart: the normal is exactly half long, still taken
+    slant = np.array([1.0, 0, 0, np.sqrt(0.75), 0.5, 0])
+    assert len(geometry([image(z, orientation=slant) for z in (1, 3)])[0]) == 2
+    # 1 micrometre apart is one position (exactly: 0.001 - 0 is 0.001)
+    stack, proj, _a, notes = geometry([image(z) for z in (0.0, 0.001, 2.0, 4.0)])
+    np.testing.assert_array_equal(proj, [0, 2, 4])
+    assert notes == ["1 slice(s) at a duplicate position were left out"]
+    _s, _p, affine, notes = geometry([image(z) for z in (0, 2, 4, 8)])
+    assert notes == ["1 missing slice(s) (spacing 2 to 4 mm, median 2 mm): resampled onto a "
+                     "uniform 2 mm grid by linear interpolation"]
+    np.testing.assert_allclose(affine[:3, 0], [0, 0, 0.002], rtol=0, atol=1e-15)
+    _s, _p, _a, notes = geometry([image(z) for z in (0, 2, 4, 6, 8, 14)])
+    assert notes[0].startswith("2 missing slice(s) (spacing 2 to 6 mm")
+    _s, _p, _a, notes = geometry([image(z) for z in (0, 2, 4.5, 6.5)])
+    assert notes == ["uneven slice spacing (spacing 2 to 2.5 mm, median 2 mm): resampled onto "
+                     "a uniform 2 mm grid by linear interpolation"]
+    # 1% of the step plus 1 micrometre is even: 0.03 mm at 2.9 mm is not
+    assert geometry([image(z) for z in (0, 2, 4.02, 6.02)])[3] == []
+    # 0.0305 mm off at 2.9 mm: above 0.029 + 0.001, below 0.058 + 0.001 or 0.029 + 0.002
+    assert geometry([image(z) for z in (0, 2.9, 5.8, 8.7305)])[3][0].startswith(
+        "uneven slice spacing")
+    # a tilt of 0.015 degrees is said, 0.005 is not (the limit is 0.01)
+    for deg, said in ((0.015, True), (0.005, False)):
+        tan = np.tan(np.radians(deg))
+        notes = geometry([image(z, y=z * tan) for z in (0, 2, 4)])[3]
+        assert any(n.startswith("gantry tilt of 0.0") for n in notes) == said
+
+
+def test_pixel_dtype():
+    def dtype(**kw):
+        return core.dicom._pixel_dtype([image(1, **kw)])
+
+    i16, f32 = np.dtype(np.int16), np.dtype(np.float32)
+    assert dtype() == i16  # 12 bits unsigned, -1024: -1024 .. 3071
+    assert dtype(bits_stored=16, intercept=-32768.0) == i16  # -32768 .. 32767
+    assert dtype(bits_stored=16, intercept=-32767.0) == f32
+    assert dtype(bits_stored=16, intercept=-32769.0) == f32
+    assert dtype(bits_stored=15, intercept=0.0) == i16 and dtype(bits_stored=15,
+                                                                 intercept=1.0) == f32
+    assert dtype(bits_stored=16, signed=True, intercept=0.0) == i16
+    assert dtype(bits_stored=16, signed=True, intercept=1.0) == f32
+    assert dtype(bits_stored=16, signed=True, intercept=-1.0) == f32
+    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=0.0) == i16
+    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=15.0) == i16
+    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=16.0) == f32
+    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=-1.0) == f32
+    assert dtype(bits_stored=12, signed=True, slope=17.0, intercept=0.0) == f32
+    assert dtype(bits_stored=12, slope=-8.0, intercept=0.0) == i16
+    assert dtype(bits_stored=12, slope=-9.0, intercept=0.0) == f32
+    assert dtype(bits_stored=20, intercept=-32768.0) == i16  # taken as 16 bits
+    assert dtype(bits_stored=0, intercept=32766.0) == i16  # taken as 1 bit: 0 or 1
+    assert dtype(bits_stored=0, intercept=32767.0) == f32
+    assert dtype(slope=0.5) == f32 and dtype(intercept=-1024.5) == f32
+    assert core.dicom._pixel_dtype([image(1), image(3, bits_stored=16)]) == f32
+
+
+def test_lowest_hu():
+    low = core.dicom._lowest_hu
+    assert low(image(1)) == -1024  # 12 bits unsigned
+    assert low(image(1, signed=True, slope=0.5, intercept=100.0)) == -924
+    assert low(image(1, signed=True, slope=2.0, intercept=0.0)) == -4096
+    assert low(image(1, bits_stored=8, slope=-1.0, intercept=0.0)) == -255
+    assert low(image(1, bits_stored=8, signed=True, slope=-1.0, intercept=0.0)) == -127
+    assert low(image(1, bits_stored=16, signed=True, slope=1.0, intercept=0.0)) == -32768
+
+
+def test_calibration():
+    cal = core.dicom._calibration
+    assert cal([image(1)]) == (None, "")
+    assert cal([image(1, rescale_type="HU"), image(3)]) == (True, "RescaleType HU")
+    assert cal([image(1, rescale_type="HOUNSFIELD UNITS")]) == (True, "RescaleType HU")
+    assert cal([image(1, rescale_type="US"), image(2, rescale_type="HU")]) == (
+        False, "RescaleType HU, US, not HU")
+    assert cal([image(1, maker="PLANMECA PROMAX")]) == (
+        False, "a cone-beam scan (planmeca in the header)")
+    assert cal([image(1, maker="SIEMENS SOMATOM MORITATE")]) == (None, "")  # a word inside
+    assert cal([image(1, samples=3)]) == (False, "a colour image")
+
+
+def test_check_frame_by_hand():
+    check = core.dicom._check_frame
+    img = image(1)
+    jpeg, j2k, rle = "1.2.840.10008.1.2.4.70", "1.2.840.10008.1.2.4.90", "1.2.840.10008.1.2.5"
+
+    def refused(data, ts):
+        with pytest.raises(core.errors.FaceTissueError) as e:
+            check(data, ts, img)
+        assert str(e.value).startswith("/scan/s1.dcm: damaged pixel data in s1.dcm: ")
+        return str(e.value).split("s1.dcm: ")[-1]
+
+    check(b"\xff\xd8" + b"\x01" * 20 + b"\xff\xd9", jpeg, img)
+    check(b"\xff\xd8" + b"\x01" * 20 + b"\xff\xd9" + b"\0" * 6, jpeg, img)  # padded
+    assert refused(b"\xff\xd8" + b"\x01" * 20 + b"\xff\xd9" + b"\0" * 7, jpeg) == \
+        "its JPEG stream is cut short (no end-of-image marker)"
+    assert refused(b"\xff\xd9" + b"\x01" * 20 + b"\xff\xd9", jpeg) == \
+        "it does not start with a JPEG start-of-image marker"
+    check(b"\xff\x4f\xff\x51" + b"\x01" * 20 + b"\xff\xd9", j2k, img)
+    check(b"\0\0\0\x0cjP  \r\n\x87\n" + b"\x01" * 20 + b"\xff\xd9", j2k, img)  # a JP2 file
+    assert refused(b"\xff\x4f\xff\x52" + b"\x01" * 20 + b"\xff\xd9", j2k) == \
+        "it does not start with a JPEG 2000 codestream or file signature"
+    assert refused(b"\xff\x4f\xff\x51" + b"\x01" * 20, j2k) == \
+        "its JPEG 2000 codestream is cut short (no end-of-codestream marker)"
+    check(b"\x01" * 10, "1.2.840.10008.1.2.1.99", img)  # not checked
+
+    def rle_frame(n, offsets, size):
+        head = np.zeros(16, "<u4")
+        head[0] = n
+        head[1:1 + len(offsets)] = offsets
+        return head.tobytes() + b"\x01" * (size - 64)
+
+    check(rle_frame(1, [64], 65), rle, img)
+    check(rle_frame(2, [64, 100], 101), rle, img)
+    check(rle_frame(15, list(range(64, 79)), 79), rle, img)
+    assert refused(b"\0" * 63, rle) == "its RLE header is cut short"
+    damaged = "its RLE header does not match its data (cut short or damaged)"
+    for frame in (rle_frame(0, [], 80), rle_frame(16, [], 80), rle_frame(2, [64, 64], 101),
+                  rle_frame(2, [64, 100], 100), rle_frame(1, [65], 80),
+                  rle_frame(2, [64, 63], 101)):
+        assert refused(frame, rle) == damaged
+
+
+def test_choose_a_series():
+    def found(by_series, **kw):
+        return core.dicom._Found("/scan", by_series, **kw)
+
+    ct3 = [image(z, series="a") for z in (1, 3, 5)]
+    ct2 = [image(z, series="b", description="") for z in (1, 3)]
+    mr5 = [image(z, series="m", modality="MR", description="t1") for z in range(5)]
+    series, notes = core.dicom._choose(found({"a": ct3}), "")
+    assert series is ct3 and notes == ["imported CT series 'head' (3 images) (UID a)"]
+    series, notes = core.dicom._choose(found({"b": ct2, "m": mr5, "a": ct3}, notes=["n"]), "")
+    assert series is ct3
+    assert notes == ["n", "the folder holds 3 series; imported the largest CT series, CT "
+                     "series 'head' (3 images) (UID a; also present: CT series b (2 images), "
+                     "MR series 't1' (5 images)); choose another in the series picker or "
+                     "with series_uid"]
+    series, notes = core.dicom._choose(found({"a": ct3, "b": ct2}, chosen_file="/scan/x",
+                                             first=ct2[0]), "")
+    assert series is ct2 and notes == ["series chosen by the file picked: CT series b "
+                                       "(2 images) (UID b)"]
+    series, notes = core.dicom._choose(found({"a": ct3, "b": ct2}), "b")
+    assert series is ct2 and notes == ["imported the series asked for, CT series b (2 images) "
+                                       "(UID b)"]
+    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan: series m is MR series "
+                       r"'t1' \(5 images\), not CT"):
+        core.dicom._choose(found({"a": ct3, "m": mr5}), "m")
+    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan: no CT series in the "
+                       r"DICOMDIR \(found MR series 't1' \(5 images\)\)"):
+        core.dicom._choose(found({"m": mr5}, dicomdir="/scan/DICOMDIR"), "")
+    lost = {"a": ["/scan/1", "/scan/2"], "b": ["/scan/3"]}
+    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan/DICOMDIR: 2 file\(s\) of "
+                       r"the series .* \(the first: /scan/1\)"):
+        core.dicom._choose(found({"a": ct3}, missing=lost, dicomdir="/scan/DICOMDIR"), "")
+    series, notes = core.dicom._choose(found({"b": ct2}, missing={"a": ["/1", "/2"]},
+                                             dicomdir="/scan/DICOMDIR"), "")
+    assert notes[-1] == ("the DICOMDIR lists 2 file(s) of other series that are not on the "
+                         "disc")
+
+
+def test_series_info_of_images():
+    imgs = [image(z, thickness=t) for z, t in ((1, 2.0), (3, 3.0), (3.0004, None), (7, 5.0))]
+    imgs.append(image(9, size=(2, 2), path="/scan/s7.dcm"))
+    info = core.dicom._info(imgs)
+    assert (info.uid, info.images, info.size, info.spacing, info.files) == (
+        "1.2.3", 5, (4, 6), (0.5, 0.25), 4)
+    assert info.thickness == 3.0  # the median of those given
+    assert info.slice_spacing == 2.0  # 1, 3, 7, 9 (3.0004 is 3 to the micrometre)
+    assert core.dicom._slice_spacing([image(1), image(3, position=None)]) is None
+    assert core.dicom._slice_spacing([image(1), image(1)]) is None
+    assert core.dicom._info([image(1)]).thickness is None
+
+
+def test_progress_of_the_header_pass_and_the_slices(classic):
+    seen = []
+    vol = run(core.dicom.read_dicom_series(str(classic[0])), seen.append)
+    assert vol.shape == (52, 96, 78)
+    # the headers take the first tenth, the slices the rest
+    assert [(p.fraction, p.message) for p in seen] == [
+        (0.0, "reading DICOM headers (0/52)"), (0.1 * 32 / 52, "reading DICOM headers (32/52)")
+    ] + [(0.1 + 0.9 * (k / 52), f"reading CT slices ({k}/52)") for k in range(0, 52, 8)]
+
+
+def test_padding_reads_as_air_or_the_lowest_value(tmp_path):
+    import pydicom
+
+    vol = small_volume((3, 10, 12))
+    paths = write_series(vol, tmp_path)
+    stored = (vol.hu.astype(np.int32) + 1024).clip(0, 4095)
+    pad = int(np.unique(stored)[5])  # stored values up to this one (some are it) are padding
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        ds.add_new(0x00280120, "US", int(stored.min()))  # PixelPaddingValue
+        ds.add_new(0x00280121, "US", pad)  # PixelPaddingRangeLimit
+        ds.RescaleIntercept = "-1000"
+        ds.save_as(p)
+    got = load(tmp_path)
+    # the lowest the 12 stored bits give is -1000 HU, above air
+    is_pad = stored <= pad
+    assert 0 < is_pad.sum() < is_pad.size
+    np.testing.assert_array_equal(got.hu, np.where(is_pad, -1000, stored - 1000))
+    assert got.padding_value == -1000 and got.description == "Face Tissue phantom"
+    assert len(got.notes) == 2 and not any("colour" in n for n in got.notes)
+    assert any(n == f"PixelPaddingValue {int(stored.min())} to {pad}: {int(is_pad.sum()):,} "
+               "padding pixels read as air" for n in got.notes), got.notes
+    # the lowest below air: read as air; one value alone
+    for p in paths:
+        edit(p, RescaleIntercept="-1100")
+        ds = pydicom.dcmread(p)
+        del ds.PixelPaddingRangeLimit
+        ds.save_as(p)
+    got = load(tmp_path)
+    one = stored == stored.min()
+    np.testing.assert_array_equal(got.hu, np.where(one, -1024, stored - 1100))
+    assert got.padding_value == -1024
+    assert any(n.startswith(f"PixelPaddingValue {int(stored.min())}: ") for n in got.notes)
+
+
+def test_colour_images_are_read_as_their_luminance(tmp_path):
+    import pydicom
+
+    vol = small_volume((3, 5, 7))
+    paths = write_series(vol, tmp_path)
+    rgb = np.random.default_rng(4).integers(0, 256, (3, 5, 7, 3)).astype(np.uint8)
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        k = int(round((float(ds.ImagePositionPatient[2]) - float(
+            vol.index_to_world[2, 3]) * 1000) / 2.0))  # the slice's index: 2 mm apart
+        ds.SamplesPerPixel, ds.PhotometricInterpretation, ds.PlanarConfiguration = 3, "RGB", 0
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit = 8, 8, 7
+        ds.RescaleIntercept = "0"
+        ds.PixelData = rgb[k].tobytes()
+        ds.save_as(p)
+    got = load(tmp_path)
+    lum = np.rint(rgb.astype(np.float32) @ np.float32([0.299, 0.587, 0.114]))
+    assert got.hu.dtype == np.int16
+    np.testing.assert_array_equal(got.hu, lum)
+    assert got.calibrated is False and got.calibration == "a colour image"
+    assert "colour images: read as their luminance (0.299 R + 0.587 G + 0.114 B)" in got.notes
+
+
+
+def test_other_files_and_a_file_of_no_modality(tmp_path):
+    paths = write_series(small_volume((3, 4, 5)), tmp_path)
+    (tmp_path / "notes.txt").write_text("not a scan")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "x.bin").write_bytes(b"\0" * 10)
+    got = load(tmp_path)
+    assert "2 file(s) in the folder are not DICOM images and were ignored" in got.notes
+    edit(paths[0], Modality="")
+    with pytest.raises(core.errors.FaceTissueError, match=r"the image is of no modality, not "
+                       r"CT; Face Tissue needs Hounsfield units"):
+        load(paths[0])
+    # one image of its own series (an MR scout) is named beside the CT series
+    edit(paths[0], Modality="MR", SeriesInstanceUID="1.2.9")
+    got = load(tmp_path)
+    assert any("also present: MR series 'Face Tissue phantom' (1 images)" in n
+               for n in got.notes), got.notes
+
+
+def test_dicomdir_of_a_disc_copied_lower_case(disc, tmp_path):
+    cd = tmp_path / "cd"
+    shutil.copytree(os.path.dirname(disc), cd)
+    for p in sorted(cd.rglob("*"), key=lambda p: -len(p.parts)):  # deepest first
+        if p.name != "DICOMDIR":
+            p.rename(p.with_name(p.name.lower()))
+    files, missing = core.dicom._dicomdir_files(str(cd / "DICOMDIR"))
+    assert len(files) == 64 and not missing
+    assert all(f == f.lower() or "DICOMDIR" in f for f in (os.path.relpath(f, cd)
+                                                           for f in files))
+    gone = files[0]
+    os.remove(gone)
+    files, missing = core.dicom._dicomdir_files(str(cd / "DICOMDIR"))
+    assert len(files) == 63
+    # named as the DICOMDIR names it
+    (lost,) = [p for v in missing.values() for p in v]
+    assert lost.lower() == gone.lower() and lost != gone
+
+
 # -- enhanced multi-frame ------------------------------------------------------------------------
 
 def test_enhanced_copy_imports_to_the_identical_volume_and_meshes(classic, tmp_path):
@@ -656,510 +1200,3 @@ def test_syntax_without_any_decoder_is_named(raw_series, tmp_path):
     with pytest.raises(core.errors.FaceTissueError, match=r"MPEG2 Main Profile.*\(1\.2\.840\."
                        r"10008\.1\.2\.4\.100\), which Face Tissue cannot decode"):
         run(core.volume_io.load_volume(str(folder)))
-
-
-# -- the parts, on tiny inputs worked by hand ------------------------------------------------
-
-def test_annotations_resolve():
-    from conftest import assert_annotations_resolve
-
-    assert_annotations_resolve(core.dicom)
-
-
-def image(z, x=0.0, y=0.0, **kw):
-    """One placed slice: rows along +x (0.25 mm apart), columns along +y (0.5 mm)."""
-    fields = dict(path=f"/scan/s{z:g}.dcm", frame=0, frames=1, series="1.2.3",
-                  description="head", modality="CT", position=np.array([x, y, z], float),
-                  orientation=np.array([1.0, 0, 0, 0, 1.0, 0]), spacing=(0.5, 0.25),
-                  size=(4, 6), slope=1.0, intercept=-1024.0, bits_stored=12, signed=False)
-    fields.update(kw)
-    return core.dicom._Image(**fields)
-
-
-def geometry(series):
-    notes = []
-    stack, proj, affine = core.dicom._geometry(series, notes)
-    return stack, proj, affine, notes
-
-
-def test_image_name_and_series_info():
-    assert image(1).name == "s1.dcm"
-    assert image(1, frame=1, frames=3).name == "s1.dcm frame 2"
-    info = core.dicom.SeriesInfo("1.2", "head", "CT", 40, (4, 6), (0.5, 0.25), 1.25, 2.5,
-                                 "FC01", 3)
-    assert info.is_ct and not core.dicom.SeriesInfo("1", "", "MR", 1, (1, 1), None, None,
-                                                    None, "", 1).is_ct
-    assert info.dimensions() == "6x4x40"
-    assert info.label() == "head: 40 images, 6x4x40"
-    assert info.details() == ("6x4x40, 0.25 x 0.5 mm pixels, 1.25 mm apart, 2.5 mm thick, "
-                              "kernel FC01")
-    bare = core.dicom.SeriesInfo("1", "", "CT", 2, (4, 6), None, None, None, "", 1)
-    assert bare.details() == "6x4x2" and bare.label() == "(no description): 2 images, 6x4x2"
-
-
-def test_header_values():
-    d = core.dicom
-    np.testing.assert_array_equal(d._float_list(["1", "2.5"], 2), [1.0, 2.5])
-    assert d._float_list(["1", "2.5"], 3) is None
-    assert d._float_list(["1", "x"], 2) is None and d._float_list(None, 2) is None
-    assert d._float_list(["1", "inf"], 2) is None
-    assert d._number("3.5") == 3.5 and d._number(b"2") == 2.0
-    assert d._number([4, 5]) == 4.0 and d._number([], 7) == 7
-    assert d._number("x", 7) == 7 and d._number("nan", 7) == 7 and d._number(None) is None
-    assert d._text(None) == "" and d._text(" a ") == "a" and d._text(["A", "B"]) == "A\\B"
-    assert d._text(7) == "7"
-
-
-def _dataset(**attrs):
-    import pydicom
-
-    ds = pydicom.Dataset()
-    for k, v in attrs.items():
-        setattr(ds, k, v)
-    return ds
-
-
-def _one(ds, path="/scan/x.dcm"):
-    return core.dicom._images(path, core.dicom._Header(ds, 0, b""))
-
-
-def test_images_read_from_a_header():
-    ds = _dataset(SeriesInstanceUID="1.2.3", SeriesDescription=" Head ", Modality="CT ",
-                  Rows=4, Columns=6, BitsStored=12, PixelRepresentation=1,
-                  ConvolutionKernel=["FC", "01"], Manufacturer="Acme",
-                  ManufacturerModelName="X1", ImageType=["ORIGINAL", "PRIMARY"],
-                  PixelPaddingValue=-2000, PixelPaddingRangeLimit=-3000,
-                  ImagePositionPatient=[1, 2, 3], ImageOrientationPatient=[1, 0, 0, 0, 1, 0],
-                  PixelSpacing=[0.5, 0.25], RescaleSlope="0", RescaleIntercept="-1000",
-                  RescaleType="hu", SliceThickness="1.25")
-    (img,) = _one(ds)
-    assert (img.series, img.description, img.modality, img.size) == ("1.2.3", "Head", "CT",
-                                                                     (4, 6))
-    assert img.frames == 1 and img.frame == 0 and img.bits_stored == 12 and img.signed
-    assert img.samples == 1 and img.kernel == "FC\\01" and img.stack == ""
-    assert img.maker == "ACME X1 ORIGINAL\\PRIMARY HEAD"
-    assert img.padding == (-3000, -2000)
-    np.testing.assert_array_equal(img.position, [1, 2, 3])
-    np.testing.assert_array_equal(img.orientation, [1, 0, 0, 0, 1, 0])
-    assert img.spacing == (0.5, 0.25) and img.thickness == 1.25
-    assert img.slope == 1.0 and img.intercept == -1000.0 and img.rescale_type == "HU"
-    assert img.native is None  # no transfer syntax: pydicom decodes it
-    # the padding's limit below or above; no limit: the one value
-    ds.PixelPaddingRangeLimit = -1000
-    assert _one(ds)[0].padding == (-2000, -1000)
-    del ds.PixelPaddingRangeLimit
-    assert _one(ds)[0].padding == (-2000, -2000)
-    del ds.PixelPaddingValue
-    assert _one(ds)[0].padding is None
-    # defaults where the header says nothing
-    bare = _dataset(SeriesInstanceUID="9")
-    (img,) = _one(bare)
-    assert img.size == (0, 0) and img.bits_stored == 16 and not img.signed
-    assert img.samples == 1 and img.slope == 1.0 and img.intercept == 0.0
-    assert img.position is None and img.spacing is None and img.thickness is None
-    assert img.modality == "" and img.maker == "   "
-    bare.Rows, bare.Columns = None, 5  # an empty value
-    assert _one(bare)[0].size == (0, 5)
-    bare.Rows, bare.Columns = 3, None
-    assert _one(bare)[0].size == (3, 0)
-    assert _one(_dataset(Modality="CT")) == []  # no series: not an image
-
-
-def test_images_of_a_multi_frame_header():
-    from pydicom.sequence import Sequence
-
-    def group(**seqs):
-        g = _dataset()
-        for name, item in seqs.items():
-            setattr(g, name, Sequence([item]))
-        return g
-
-    per = [group(PlanePositionSequence=_dataset(ImagePositionPatient=[0, 0, z]),
-                 FrameContentSequence=_dataset(StackID=sid),
-                 PixelValueTransformationSequence=_dataset(RescaleSlope="2",
-                                                           RescaleIntercept=str(c)))
-           for z, sid, c in ((5, "1", -1000), (7, "1", -1010), (9, "2", -1020))]
-    per[2].PixelMeasuresSequence = Sequence([_dataset(PixelSpacing=[0.7, 0.6])])
-    shared = group(PixelMeasuresSequence=_dataset(PixelSpacing=[0.5, 0.25],
-                                                  SliceThickness="2"),
-                   PlaneOrientationSequence=_dataset(ImageOrientationPatient=[0, 1, 0, 0, 0,
-                                                                              -1]))
-    ds = _dataset(SeriesInstanceUID="1.2", Modality="CT", NumberOfFrames=3, Rows=4, Columns=6,
-                  ImagePositionPatient=[9, 9, 9], PixelSpacing=[3, 3], RescaleIntercept="5",
-                  SharedFunctionalGroupsSequence=Sequence([shared]),
-                  PerFrameFunctionalGroupsSequence=Sequence(per))
-    imgs = _one(ds, "/scan/multi.dcm")
-    assert [i.frame for i in imgs] == [0, 1, 2] and all(i.frames == 3 for i in imgs)
-    assert [i.name for i in imgs] == ["multi.dcm frame 1", "multi.dcm frame 2",
-                                      "multi.dcm frame 3"]
-    assert [i.position.tolist() for i in imgs] == [[0, 0, 5], [0, 0, 7], [0, 0, 9]]
-    assert [i.spacing for i in imgs] == [(0.5, 0.25), (0.5, 0.25), (0.7, 0.6)]
-    assert [i.intercept for i in imgs] == [-1000, -1010, -1020]
-    assert [i.slope for i in imgs] == [2, 2, 2] and [i.stack for i in imgs] == ["1", "1", "2"]
-    assert all(i.thickness == 2 for i in imgs)
-    np.testing.assert_array_equal(imgs[1].orientation, [0, 1, 0, 0, 0, -1])
-    # without per-frame positions, the top level's one does not place the frames
-    for g in per:
-        del g.PlanePositionSequence
-    assert all(i.position is None for i in _one(ds))
-    # per-frame groups that do not match the frames: the shared ones and the top level
-    ds.NumberOfFrames = 2
-    imgs = _one(ds)
-    assert [i.intercept for i in imgs] == [5, 5] and imgs[0].spacing == (0.5, 0.25)
-
-
-def test_files_dicomdir_and_the_dicom_probe(tmp_path):
-    d = core.dicom
-
-    def dicom_file(p):
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_bytes(b"\0" * 128 + b"DICM" + b"\0" * 8)
-
-    def other(p):
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_bytes(b"\0" * 140)
-
-    (tmp_path / "a").mkdir()
-    for name in ("DICOMDIR", ".hidden", "x", "sub/y"):
-        other(tmp_path / "a" / name)
-    assert d._list_files(str(tmp_path / "a")) == [str(tmp_path / "a" / "sub" / "y"),
-                                                  str(tmp_path / "a" / "x")]
-    assert d.find_dicomdir(str(tmp_path / "a")) == str(tmp_path / "a" / "DICOMDIR")
-    assert d.find_dicomdir(str(tmp_path / "a" / "DICOMDIR")) == str(tmp_path / "a" / "DICOMDIR")
-    assert d.find_dicomdir(str(tmp_path / "a" / "x")) is None
-    other(tmp_path / "low" / "dicomdir")
-    assert d.find_dicomdir(str(tmp_path / "low")) == str(tmp_path / "low" / "dicomdir")
-    assert d.find_dicomdir(str(tmp_path / "a" / "sub")) is None
-    assert d.looks_like_dicom(str(tmp_path / "a"))  # its DICOMDIR
-    # the 16th file is looked at, the 17th is not
-    for n in (15, 16):
-        f = tmp_path / f"files{n}"
-        for k in range(n):
-            other(f / f"f{k:02d}")
-        dicom_file(f / "z.dcm")
-        assert d.looks_like_dicom(str(f)) == (n == 15)
-    dicom_file(tmp_path / "dot" / ".z.dcm")
-    other(tmp_path / "dot" / "a")
-    assert not d.looks_like_dicom(str(tmp_path / "dot"))
-    # the first 4 subfolders only
-    for k in range(5):
-        other(tmp_path / "subs" / f"s{k}" / "a")
-    dicom_file(tmp_path / "subs" / "s4" / "b")
-    assert not d.looks_like_dicom(str(tmp_path / "subs"))
-    dicom_file(tmp_path / "subs" / "s3" / "b")
-    assert d.looks_like_dicom(str(tmp_path / "subs"))
-    # after 16 files, no more folders
-    for k in range(16):
-        other(tmp_path / "full" / f"f{k:02d}")
-    dicom_file(tmp_path / "full" / "sub" / "b")
-    assert not d.looks_like_dicom(str(tmp_path / "full"))
-    # folders nested 9 deep: the 9th (8 below the top) is looked at, the 10th is not
-    for depth in (8, 9):
-        deep = tmp_path / f"deep{depth}"
-        dicom_file(deep.joinpath(*[f"d{k}" for k in range(depth)], "b"))
-        assert d.looks_like_dicom(str(deep)) == (depth == 8)
-
-
-def test_geometry_sorts_places_and_spaces():
-    stack, proj, affine, notes = geometry([image(9), image(5), image(7)])
-    assert [s.position[2] for s in stack] == [5, 7, 9]
-    np.testing.assert_array_equal(proj, [5, 7, 9])
-    want = np.eye(4)
-    want[:3, 0] = [0, 0, 0.002]  # slice step 2 mm along the normal
-    want[:3, 1] = [0, 0.0005, 0]  # between rows (PixelSpacing[0]) along the columns
-    want[:3, 2] = [0.00025, 0, 0]  # between columns along the rows
-    want[:3, 3] = [0, 0, 0.005]
-    np.testing.assert_allclose(affine, want, rtol=0, atol=1e-15)
-    assert notes == []
-
-
-def test_geometry_leaves_out_what_cannot_be_placed():
-    stack, _p, _a, notes = geometry([image(1), image(3), image(5),
-                                     image(7, position=None), image(9, spacing=None),
-                                     image(11, size=(0, 6))])
-    assert len(stack) == 3
-    assert notes == ["3 image(s) without position, orientation or pixel spacing were left out"]
-    # a multi-frame file: some frames unplaced is fine, all of them is not
-    part = [image(1, path="/scan/m.dcm", frames=2, frame=0),
-            image(2, path="/scan/m.dcm", frames=2, frame=1, position=None), image(3), image(5)]
-    assert len(geometry(part)[0]) == 3
-    whole = [image(1, path="/scan/m.dcm", frames=2, frame=k, position=None) for k in (0, 1)]
-    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan/m\.dcm: a multi-frame file "
-                       r"\(2 frames\) without per-frame positions"):
-        geometry(whole + [image(3), image(5)])
-    with pytest.raises(core.errors.FaceTissueError,
-                       match=r"^/scan: the CT series has 1 usable slice\(s\)"):
-        geometry([image(1), image(3, orientation=None)])
-    with pytest.raises(core.errors.FaceTissueError, match="all slices of the CT series are "
-                       "at one position"):
-        geometry([image(1), image(1, x=1e-4)])
-
-
-def test_geometry_keeps_the_main_stack():
-    mixed = [image(z) for z in (1, 3, 5)] + [image(2, size=(3, 3)), image(4, stack="2")]
-    stack, _p, _a, notes = geometry(mixed)
-    assert [s.position[2] for s in stack] == [1, 3, 5]
-    assert notes == ["mixed image sizes, orientations or stacks in the series: kept the 3 "
-                     "slices of 6x4, left out 1 of 3x3, 1 of 6x4 (stack 2)"]
-    stack, _p, _a, notes = geometry([image(z, stack="A") for z in (1, 3)] + [image(5)])
-    assert notes[0].startswith("mixed image sizes, orientations or stacks in the series: "
-                               "kept the 2 slices of 6x4 (stack A), left out 1 of 6x4")
-    # side by side: the largest stack, found by its place across the slices
-    side = [image(z) for z in (0, 2, 4, 6)] + [image(z, x=50.0) for z in (1, 3)]
-    stack, proj, _a, notes = geometry(side)
-    np.testing.assert_array_equal(proj, [0, 2, 4, 6])
-    assert notes == ["the images lie in 2 stacks side by side: kept the largest (4 slices), "
-                     "left out 2"]
-    # 0.15 mm apart, but on either side of a whole millimetre: still two stacks
-    near = [image(z, x=0.45) for z in (0, 2, 4, 6, 8, 10)] + [image(z, x=0.6) for z in (1, 3)]
-    stack, proj, _a, notes = geometry(near)
-    np.testing.assert_array_equal(proj, [0, 2, 4, 6, 8, 10])
-    assert notes[0].startswith("the images lie in 2 stacks side by side")
-    with pytest.raises(core.errors.FaceTissueError, match=r"do not lie on a line \(off by up "
-                       r"to 0\.\d\d mm\)"):
-        geometry([image(z, x=0.2 if z == 4 else 0.0) for z in (0, 2, 4, 6, 8)])
-
-
-def test_geometry_orientation_duplicates_and_spacing_notes():
-    with pytest.raises(core.errors.FaceTissueError, match=r"ImageOrientationPatient "
-                       r"\[1\.0, 0\.0, 0\.0, 1\.0, 0\.0, 0\.0\] is not two perpendicular"):
-        geometry([image(z, orientation=np.array([1.0, 0, 0, 1, 0, 0])) for z in (1, 3)])
-    # 30 degrees apart: the normal is exactly half long, still taken
-    slant = np.array([1.0, 0, 0, np.sqrt(0.75), 0.5, 0])
-    assert len(geometry([image(z, orientation=slant) for z in (1, 3)])[0]) == 2
-    # 1 micrometre apart is one position (exactly: 0.001 - 0 is 0.001)
-    stack, proj, _a, notes = geometry([image(z) for z in (0.0, 0.001, 2.0, 4.0)])
-    np.testing.assert_array_equal(proj, [0, 2, 4])
-    assert notes == ["1 slice(s) at a duplicate position were left out"]
-    _s, _p, affine, notes = geometry([image(z) for z in (0, 2, 4, 8)])
-    assert notes == ["1 missing slice(s) (spacing 2 to 4 mm, median 2 mm): resampled onto a "
-                     "uniform 2 mm grid by linear interpolation"]
-    np.testing.assert_allclose(affine[:3, 0], [0, 0, 0.002], rtol=0, atol=1e-15)
-    _s, _p, _a, notes = geometry([image(z) for z in (0, 2, 4, 6, 8, 14)])
-    assert notes[0].startswith("2 missing slice(s) (spacing 2 to 6 mm")
-    _s, _p, _a, notes = geometry([image(z) for z in (0, 2, 4.5, 6.5)])
-    assert notes == ["uneven slice spacing (spacing 2 to 2.5 mm, median 2 mm): resampled onto "
-                     "a uniform 2 mm grid by linear interpolation"]
-    # 1% of the step plus 1 micrometre is even: 0.03 mm at 2.9 mm is not
-    assert geometry([image(z) for z in (0, 2, 4.02, 6.02)])[3] == []
-    # 0.0305 mm off at 2.9 mm: above 0.029 + 0.001, below 0.058 + 0.001 or 0.029 + 0.002
-    assert geometry([image(z) for z in (0, 2.9, 5.8, 8.7305)])[3][0].startswith(
-        "uneven slice spacing")
-    # a tilt of 0.015 degrees is said, 0.005 is not (the limit is 0.01)
-    for deg, said in ((0.015, True), (0.005, False)):
-        tan = np.tan(np.radians(deg))
-        notes = geometry([image(z, y=z * tan) for z in (0, 2, 4)])[3]
-        assert any(n.startswith("gantry tilt of 0.0") for n in notes) == said
-
-
-def test_pixel_dtype():
-    def dtype(**kw):
-        return core.dicom._pixel_dtype([image(1, **kw)])
-
-    i16, f32 = np.dtype(np.int16), np.dtype(np.float32)
-    assert dtype() == i16  # 12 bits unsigned, -1024: -1024 .. 3071
-    assert dtype(bits_stored=16, intercept=-32768.0) == i16  # -32768 .. 32767
-    assert dtype(bits_stored=16, intercept=-32767.0) == f32
-    assert dtype(bits_stored=16, intercept=-32769.0) == f32
-    assert dtype(bits_stored=15, intercept=0.0) == i16 and dtype(bits_stored=15,
-                                                                 intercept=1.0) == f32
-    assert dtype(bits_stored=16, signed=True, intercept=0.0) == i16
-    assert dtype(bits_stored=16, signed=True, intercept=1.0) == f32
-    assert dtype(bits_stored=16, signed=True, intercept=-1.0) == f32
-    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=0.0) == i16
-    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=15.0) == i16
-    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=16.0) == f32
-    assert dtype(bits_stored=12, signed=True, slope=16.0, intercept=-1.0) == f32
-    assert dtype(bits_stored=12, signed=True, slope=17.0, intercept=0.0) == f32
-    assert dtype(bits_stored=12, slope=-8.0, intercept=0.0) == i16
-    assert dtype(bits_stored=12, slope=-9.0, intercept=0.0) == f32
-    assert dtype(bits_stored=20, intercept=-32768.0) == i16  # taken as 16 bits
-    assert dtype(bits_stored=0, intercept=32766.0) == i16  # taken as 1 bit: 0 or 1
-    assert dtype(bits_stored=0, intercept=32767.0) == f32
-    assert dtype(slope=0.5) == f32 and dtype(intercept=-1024.5) == f32
-    assert core.dicom._pixel_dtype([image(1), image(3, bits_stored=16)]) == f32
-
-
-def test_lowest_hu():
-    low = core.dicom._lowest_hu
-    assert low(image(1)) == -1024  # 12 bits unsigned
-    assert low(image(1, signed=True, slope=0.5, intercept=100.0)) == -924
-    assert low(image(1, signed=True, slope=2.0, intercept=0.0)) == -4096
-    assert low(image(1, bits_stored=8, slope=-1.0, intercept=0.0)) == -255
-    assert low(image(1, bits_stored=8, signed=True, slope=-1.0, intercept=0.0)) == -127
-    assert low(image(1, bits_stored=16, signed=True, slope=1.0, intercept=0.0)) == -32768
-
-
-def test_calibration():
-    cal = core.dicom._calibration
-    assert cal([image(1)]) == (None, "")
-    assert cal([image(1, rescale_type="HU"), image(3)]) == (True, "RescaleType HU")
-    assert cal([image(1, rescale_type="HOUNSFIELD UNITS")]) == (True, "RescaleType HU")
-    assert cal([image(1, rescale_type="US"), image(2, rescale_type="HU")]) == (
-        False, "RescaleType HU, US, not HU")
-    assert cal([image(1, maker="PLANMECA PROMAX")]) == (
-        False, "a cone-beam scan (planmeca in the header)")
-    assert cal([image(1, maker="SIEMENS SOMATOM MORITATE")]) == (None, "")  # a word inside
-    assert cal([image(1, samples=3)]) == (False, "a colour image")
-
-
-def test_check_frame_by_hand():
-    check = core.dicom._check_frame
-    img = image(1)
-    jpeg, j2k, rle = "1.2.840.10008.1.2.4.70", "1.2.840.10008.1.2.4.90", "1.2.840.10008.1.2.5"
-
-    def refused(data, ts):
-        with pytest.raises(core.errors.FaceTissueError) as e:
-            check(data, ts, img)
-        assert str(e.value).startswith("/scan/s1.dcm: damaged pixel data in s1.dcm: ")
-        return str(e.value).split("s1.dcm: ")[-1]
-
-    check(b"\xff\xd8" + b"\x01" * 20 + b"\xff\xd9", jpeg, img)
-    check(b"\xff\xd8" + b"\x01" * 20 + b"\xff\xd9" + b"\0" * 6, jpeg, img)  # padded
-    assert refused(b"\xff\xd8" + b"\x01" * 20 + b"\xff\xd9" + b"\0" * 7, jpeg) == \
-        "its JPEG stream is cut short (no end-of-image marker)"
-    assert refused(b"\xff\xd9" + b"\x01" * 20 + b"\xff\xd9", jpeg) == \
-        "it does not start with a JPEG start-of-image marker"
-    check(b"\xff\x4f\xff\x51" + b"\x01" * 20 + b"\xff\xd9", j2k, img)
-    check(b"\0\0\0\x0cjP  \r\n\x87\n" + b"\x01" * 20 + b"\xff\xd9", j2k, img)  # a JP2 file
-    assert refused(b"\xff\x4f\xff\x52" + b"\x01" * 20 + b"\xff\xd9", j2k) == \
-        "it does not start with a JPEG 2000 codestream or file signature"
-    assert refused(b"\xff\x4f\xff\x51" + b"\x01" * 20, j2k) == \
-        "its JPEG 2000 codestream is cut short (no end-of-codestream marker)"
-    check(b"\x01" * 10, "1.2.840.10008.1.2.1.99", img)  # not checked
-
-    def rle_frame(n, offsets, size):
-        head = np.zeros(16, "<u4")
-        head[0] = n
-        head[1:1 + len(offsets)] = offsets
-        return head.tobytes() + b"\x01" * (size - 64)
-
-    check(rle_frame(1, [64], 65), rle, img)
-    check(rle_frame(2, [64, 100], 101), rle, img)
-    check(rle_frame(15, list(range(64, 79)), 79), rle, img)
-    assert refused(b"\0" * 63, rle) == "its RLE header is cut short"
-    damaged = "its RLE header does not match its data (cut short or damaged)"
-    for frame in (rle_frame(0, [], 80), rle_frame(16, [], 80), rle_frame(2, [64, 64], 101),
-                  rle_frame(2, [64, 100], 100), rle_frame(1, [65], 80),
-                  rle_frame(2, [64, 63], 101)):
-        assert refused(frame, rle) == damaged
-
-
-def test_choose_a_series():
-    def found(by_series, **kw):
-        return core.dicom._Found("/scan", by_series, **kw)
-
-    ct3 = [image(z, series="a") for z in (1, 3, 5)]
-    ct2 = [image(z, series="b", description="") for z in (1, 3)]
-    mr5 = [image(z, series="m", modality="MR", description="t1") for z in range(5)]
-    series, notes = core.dicom._choose(found({"a": ct3}), "")
-    assert series is ct3 and notes == ["imported CT series 'head' (3 images) (UID a)"]
-    series, notes = core.dicom._choose(found({"b": ct2, "m": mr5, "a": ct3}, notes=["n"]), "")
-    assert series is ct3
-    assert notes == ["n", "the folder holds 3 series; imported the largest CT series, CT "
-                     "series 'head' (3 images) (UID a; also present: CT series b (2 images), "
-                     "MR series 't1' (5 images)); choose another in the series picker or "
-                     "with series_uid"]
-    series, notes = core.dicom._choose(found({"a": ct3, "b": ct2}, chosen_file="/scan/x",
-                                             first=ct2[0]), "")
-    assert series is ct2 and notes == ["series chosen by the file picked: CT series b "
-                                       "(2 images) (UID b)"]
-    series, notes = core.dicom._choose(found({"a": ct3, "b": ct2}), "b")
-    assert series is ct2 and notes == ["imported the series asked for, CT series b (2 images) "
-                                       "(UID b)"]
-    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan: series m is MR series "
-                       r"'t1' \(5 images\), not CT"):
-        core.dicom._choose(found({"a": ct3, "m": mr5}), "m")
-    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan: no CT series in the "
-                       r"DICOMDIR \(found MR series 't1' \(5 images\)\)"):
-        core.dicom._choose(found({"m": mr5}, dicomdir="/scan/DICOMDIR"), "")
-    lost = {"a": ["/scan/1", "/scan/2"], "b": ["/scan/3"]}
-    with pytest.raises(core.errors.FaceTissueError, match=r"^/scan/DICOMDIR: 2 file\(s\) of "
-                       r"the series .* \(the first: /scan/1\)"):
-        core.dicom._choose(found({"a": ct3}, missing=lost, dicomdir="/scan/DICOMDIR"), "")
-    series, notes = core.dicom._choose(found({"b": ct2}, missing={"a": ["/1", "/2"]},
-                                             dicomdir="/scan/DICOMDIR"), "")
-    assert notes[-1] == ("the DICOMDIR lists 2 file(s) of other series that are not on the "
-                         "disc")
-
-
-def test_series_info_of_images():
-    imgs = [image(z, thickness=t) for z, t in ((1, 2.0), (3, 3.0), (3.0004, None), (7, 5.0))]
-    imgs.append(image(9, size=(2, 2), path="/scan/s7.dcm"))
-    info = core.dicom._info(imgs)
-    assert (info.uid, info.images, info.size, info.spacing, info.files) == (
-        "1.2.3", 5, (4, 6), (0.5, 0.25), 4)
-    assert info.thickness == 3.0  # the median of those given
-    assert info.slice_spacing == 2.0  # 1, 3, 7, 9 (3.0004 is 3 to the micrometre)
-    assert core.dicom._slice_spacing([image(1), image(3, position=None)]) is None
-    assert core.dicom._slice_spacing([image(1), image(1)]) is None
-    assert core.dicom._info([image(1)]).thickness is None
-
-
-def test_progress_of_the_header_pass_and_the_slices(classic):
-    seen = []
-    vol = run(core.dicom.read_dicom_series(str(classic[0])), seen.append)
-    assert vol.shape == (52, 96, 78)
-    # the headers take the first tenth, the slices the rest
-    assert [(p.fraction, p.message) for p in seen] == [
-        (0.0, "reading DICOM headers (0/52)"), (0.1 * 32 / 52, "reading DICOM headers (32/52)")
-    ] + [(0.1 + 0.9 * (k / 52), f"reading CT slices ({k}/52)") for k in range(0, 52, 8)]
-
-
-def test_padding_reads_as_air_or_the_lowest_value(tmp_path):
-    import pydicom
-
-    vol = small_volume((3, 10, 12))
-    paths = write_series(vol, tmp_path)
-    stored = (vol.hu.astype(np.int32) + 1024).clip(0, 4095)
-    pad = int(np.unique(stored)[5])  # stored values up to this one (some are it) are padding
-    for p in paths:
-        ds = pydicom.dcmread(p)
-        ds.add_new(0x00280120, "US", int(stored.min()))  # PixelPaddingValue
-        ds.add_new(0x00280121, "US", pad)  # PixelPaddingRangeLimit
-        ds.RescaleIntercept = "-1000"
-        ds.save_as(p)
-    got = load(tmp_path)
-    # the lowest the 12 stored bits give is -1000 HU, above air
-    is_pad = stored <= pad
-    assert 0 < is_pad.sum() < is_pad.size
-    np.testing.assert_array_equal(got.hu, np.where(is_pad, -1000, stored - 1000))
-    assert got.padding_value == -1000 and got.description == "Face Tissue phantom"
-    assert len(got.notes) == 2 and not any("colour" in n for n in got.notes)
-    assert any(n == f"PixelPaddingValue {int(stored.min())} to {pad}: {int(is_pad.sum()):,} "
-               "padding pixels read as air" for n in got.notes), got.notes
-    # the lowest below air: read as air; one value alone
-    for p in paths:
-        edit(p, RescaleIntercept="-1100")
-        ds = pydicom.dcmread(p)
-        del ds.PixelPaddingRangeLimit
-        ds.save_as(p)
-    got = load(tmp_path)
-    one = stored == stored.min()
-    np.testing.assert_array_equal(got.hu, np.where(one, -1024, stored - 1100))
-    assert got.padding_value == -1024
-    assert any(n.startswith(f"PixelPaddingValue {int(stored.min())}: ") for n in got.notes)
-
-
-def test_colour_images_are_read_as_their_luminance(tmp_path):
-    import pydicom
-
-    vol = small_volume((3, 5, 7))
-    paths = write_series(vol, tmp_path)
-    rgb = np.random.default_rng(4).integers(0, 256, (3, 5, 7, 3)).astype(np.uint8)
-    for p in paths:
-        ds = pydicom.dcmread(p)
-        k = int(round((float(ds.ImagePositionPatient[2]) - float(
-            vol.index_to_world[2, 3]) * 1000) / 2.0))  # the slice's index: 2 mm apart
-        ds.SamplesPerPixel, ds.PhotometricInterpretation, ds.PlanarConfiguration = 3, "RGB", 0
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit = 8, 8, 7
-        ds.RescaleIntercept = "0"
-        ds.PixelData = rgb[k].tobytes()
-        ds.save_as(p)
-    got = load(tmp_path)
-    lum = np.rint(rgb.astype(np.float32) @ np.float32([0.299, 0.587, 0.114]))
-    assert got.hu.dtype == np.int16
-    np.testing.assert_array_equal(got.hu, lum)
-    assert got.calibrated is False and got.calibration == "a colour image"
-    assert "colour images: read as their luminance (0.299 R + 0.587 G + 0.114 B)" in got.notes
-
