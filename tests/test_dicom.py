@@ -651,6 +651,19 @@ def test_dicomdir_of_a_disc_copied_lower_case(disc, tmp_path):
     assert lost.lower() == gone.lower() and lost != gone
 
 
+def test_a_series_over_two_folders_is_named_by_its_first_slice(tmp_path):
+    import pydicom
+
+    paths = write_series(small_volume((4, 4, 5)), tmp_path / "all")
+    by_z = sorted(paths, key=lambda p: float(pydicom.dcmread(p).ImagePositionPatient[2]))
+    for k, p in enumerate(by_z):  # the lowest slice in a, the next in b, ...
+        sub = tmp_path / "all" / "ab"[k % 2]
+        sub.mkdir(exist_ok=True)
+        shutil.move(p, sub / os.path.basename(p))
+    got = load(tmp_path / "all")
+    assert got.source == str(tmp_path / "all" / "a") and got.shape == (4, 4, 5)
+
+
 # -- enhanced multi-frame ------------------------------------------------------------------------
 
 def test_enhanced_copy_imports_to_the_identical_volume_and_meshes(classic, tmp_path):
