@@ -435,6 +435,7 @@ def test_lowest_hu():
     assert low(image(1, signed=True, slope=0.5, intercept=100.0)) == -924
     assert low(image(1, signed=True, slope=2.0, intercept=0.0)) == -4096
     assert low(image(1, bits_stored=8, slope=-1.0, intercept=0.0)) == -255
+    assert low(image(1, bits_stored=8, slope=-2.0, intercept=3.0)) == -507
     assert low(image(1, bits_stored=8, signed=True, slope=-1.0, intercept=0.0)) == -127
     assert low(image(1, bits_stored=16, signed=True, slope=1.0, intercept=0.0)) == -32768
 

@@ -178,6 +178,12 @@ def test_uniform_targets_exactness_limit_and_the_last_slice_overshot():
     np.testing.assert_array_equal(hi, [0, 1, 3, 3, 3, 4])
     np.testing.assert_allclose(frac, [0, 0, 6e-9 / (4 + 6e-9), (2 + 6e-9) / (4 + 6e-9), 0, 1],
                                rtol=1e-6, atol=0)
+    # a target exactly 1e-9 of the way past a slice is on it (found by search: 1.0000000117e-7
+    # past the slice at 0, of 100.0000012 to the next)
+    far, step = 100.00000116860974, 1.0000001000000012
+    assert (-1.0 + step) / far == 1e-9
+    lo, hi, frac = core.volume.uniform_targets(np.array([-1.0, 0.0, far]), step)
+    assert (lo[1], hi[1], frac[1]) == (1, 1, 0.0) and (lo[2], hi[2]) == (1, 2)
     # past the last slice: 3 is read as the last slice
     lo, hi, frac = core.volume.uniform_targets(np.array([0.0, 1.0, 2.9]), 1.0)
     np.testing.assert_array_equal(lo, [0, 1, 1, 1])
