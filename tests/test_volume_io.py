@@ -403,3 +403,30 @@ def test_store_hu_goes_float_where_int16_cannot_be_exact():
     wide = core.volume.store_hu(stored, 10, -1024)  # 40950 - 1024 is past int16
     assert wide.dtype == np.float32
     np.testing.assert_array_equal(wide, [-1024, 39926])
+
+
+def test_annotations_resolve():
+    from conftest import assert_annotations_resolve
+
+    assert_annotations_resolve(core.volume_io)
+
+
+def test_readers_keep_the_scans_grid_by_default(tmp_path):
+    """Called on their own (no voxel size, no memory limit), 0.5 mm voxels stay."""
+    import nibabel as nib
+    import nrrd
+    import tifffile
+
+    io = core.volume_io
+    data = np.arange(4 * 6 * 8, dtype=np.int16).reshape(4, 6, 8) - 1000  # slice, row, column
+    nrrd.write(str(tmp_path / "a.nrrd"), data.T, {"spacings": [0.5, 0.5, 0.5]})
+    nib.save(nib.Nifti1Image(data.T.copy(), np.diag([0.5, 0.5, 0.5, 1.0])),
+             str(tmp_path / "a.nii"))
+    tifffile.imwrite(str(tmp_path / "a.tif"), data, imagej=True, resolution=(2.0, 2.0),
+                     metadata={"spacing": 0.5, "unit": "mm"})
+    for reader, name in ((io.read_nrrd, "a.nrrd"), (io.read_nifti, "a.nii"),
+                         (io.read_tiff, "a.tif")):
+        vol = core.progress.run(reader(str(tmp_path / name)))
+        assert vol.shape == (4, 6, 8), name
+        np.testing.assert_allclose(vol.spacing_mm, [0.5, 0.5, 0.5], rtol=1e-6)
+        assert not any("resampled" in n or "coarser" in n for n in vol.notes), vol.notes
