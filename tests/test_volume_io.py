@@ -430,3 +430,14 @@ def test_readers_keep_the_scans_grid_by_default(tmp_path):
         assert vol.shape == (4, 6, 8), name
         np.testing.assert_allclose(vol.spacing_mm, [0.5, 0.5, 0.5], rtol=1e-6)
         assert not any("resampled" in n or "coarser" in n for n in vol.notes), vol.notes
+
+
+def test_single_volume_4d_nifti_on_a_coarser_grid(tmp_path):
+    import nibabel as nib
+
+    raw = np.arange(8 * 6 * 4, dtype=np.int16).reshape(8, 6, 4) - 1000  # i, j, k
+    nib.save(nib.Nifti1Image(raw[..., None], np.eye(4)), str(tmp_path / "d.nii"))
+    vol = load(tmp_path / "d.nii", voxel_size_mm=2.0)
+    assert vol.shape == (2, 3, 4)  # k, j, i in blocks of 2
+    block = raw[:2, :2, :2].astype(np.float64).mean()  # the first block, by hand
+    assert vol.hu[0, 0, 0] == np.rint(block)
