@@ -517,6 +517,8 @@ def test_choose_a_series():
     series, notes = core.dicom._choose(found({"a": ct3, "b": ct2}), "b")
     assert series is ct2 and notes == ["imported the series asked for, CT series b (2 images) "
                                        "(UID b)"]
+    one = [image(1, series="one", description="scout")]  # asked for by its UID: one image
+    assert core.dicom._choose(found({"a": ct3, "one": one}), "one")[0] is one
     with pytest.raises(core.errors.FaceTissueError, match=r"^/scan: series m is MR series "
                        r"'t1' \(5 images\), not CT"):
         core.dicom._choose(found({"a": ct3, "m": mr5}), "m")
