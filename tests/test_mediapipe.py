@@ -75,3 +75,95 @@ def test_the_topology_tables_are_the_canonical_meshs(registered):
             np.testing.assert_allclose((mm[left_id] - centre)[[0, 2]],
                                        DOCUMENTED_MUSCLE_LANDMARKS[name], atol=0.5,
                                        err_msg=name)
+
+
+@pytest.mark.data(MEDIAPIPE_OBJ)
+@pytest.mark.bpy
+def test_the_soft_tissue_points_and_the_slit_on_the_canonical_mesh(registered):
+    """Down the midline: pronasale (the most anterior vertex of all), subnasale, labrale
+    superius, the inner lips (13 over 14), labrale inferius, soft pogonion (the most
+    anterior below labrale inferius), soft menton (the lowest). The slit: a triangle
+    strip between the inner contours, one triangle on each contour edge (18 in all)."""
+    mp = core.mediapipe
+    v, t = read_mesh(MEDIAPIPE_OBJ, 0.01)
+    midline = np.flatnonzero(np.abs(v[:, 0]) < 1e-9)
+    down = [mp.PRONASALE, mp.SUBNASALE, mp.LABRALE_SUPERIUS, *mp.MOUTH_INNER,
+            mp.LABRALE_INFERIUS, mp.SOFT_POGONION, mp.SOFT_MENTON]
+    assert set(down) <= set(midline.tolist())
+    assert (np.diff(v[down, 2]) < 0).all()
+    assert mp.PRONASALE == int(np.argmin(v[:, 1]))
+    assert mp.SOFT_MENTON == midline[np.argmin(v[midline, 2])]
+    chin = midline[v[midline, 2] < v[mp.LABRALE_INFERIUS, 2]]
+    assert mp.SOFT_POGONION == chin[np.argmin(v[chin, 1])]
+    slit = t[mp.mouth_slit(t)]
+    assert len(slit) == 2 * (len(mp.UPPER_LIP_INNER) - 1) - 2
+    corners = set(mp.UPPER_LIP_INNER) | set(mp.LOWER_LIP_INNER)
+    assert set(slit.ravel().tolist()) == corners
+    for contour in (mp.UPPER_LIP_INNER, mp.LOWER_LIP_INNER):
+        for a, b in zip(contour[:-1], contour[1:]):
+            assert ((slit == a).any(axis=1) & (slit == b).any(axis=1)).sum() == 1, (a, b)
+
+
+# -- issue 18: the parts on tiny inputs with answers by hand ---------------------------------
+
+def _rings(reverse=False):
+    """Triangles holding every ring edge the topology test asks for, and nothing else of
+    note (the third corner is vertex 467, in no ring): only edges count, either way."""
+    ring = [(u, v) if reverse else (v, u) for v, us in core.mediapipe.NEIGHBOURS.items()
+            for u in us]
+    return np.array([(a, b, 467) for a, b in ring])
+
+
+def test_the_topology_is_told_by_its_rings_whatever_their_winding():
+    mp = core.mediapipe
+    t = _rings()
+    assert mp.is_mediapipe(468, t) and mp.is_mediapipe(468, _rings(reverse=True))
+    assert not mp.is_mediapipe(467, t) and not mp.is_mediapipe(469, t)
+    assert not mp.is_mediapipe(468, t[1:])  # one ring edge gone
+    assert not mp.is_mediapipe(468, np.zeros((0, 3), np.int64))
+    assert not mp.is_mediapipe(468, np.r_[t, [[0, 1, -1]]])
+    assert not mp.is_mediapipe(468, np.r_[t, [[0, 1, 468]]])
+    assert mp.is_mediapipe(468, t.ravel())  # flat, as foreach_get gives it
+
+
+def test_the_muscle_landmarks_by_group_name():
+    got = core.mediapipe.muscle_landmarks()
+    assert len(got) == 2 * 15 + 1 and got["mouth_middle"] == (13, 14)
+    assert got["zygoma.L"] == 352 and got["zygoma.R"] == 123
+    assert got["brow_corrugator.L"] == 296 and got["brow_corrugator.R"] == 66
+
+
+def test_the_slit_is_the_triangles_across_the_inner_lips():
+    mp = core.mediapipe
+    t = np.array([[78, 191, 95],  # the corner: 78 on both contours
+                  [13, 14, 82],  # upper, lower, upper
+                  [13, 82, 81],  # upper only
+                  [88, 178, 87],  # lower only
+                  [78, 308, 13],  # both corners and an upper: nothing only lower
+                  [78, 308, 14],  # nothing only upper
+                  [13, 14, 0]])  # one corner on neither
+    np.testing.assert_array_equal(mp.mouth_slit(t), [1, 1, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(mp.mouth_slit(t.ravel()), mp.mouth_slit(t))
+
+
+def test_above_the_slit_between_the_corners():
+    """Inner contours 2 apart about the slit z = x / 8, from the corner 78 (x = -5) to
+    308 (x = 5): a vertex is above when strictly over the slit and strictly between the
+    corners' x."""
+    mp = core.mediapipe
+    outer = np.full((468, 3), 100.0)
+    x = np.arange(-4.0, 5.0)
+    outer[list(mp.UPPER_LIP_INNER[1:-1])] = np.c_[x, np.zeros(9), x / 8 + 1]
+    outer[list(mp.LOWER_LIP_INNER[1:-1])] = np.c_[x, np.zeros(9), x / 8 - 1]
+    outer[78], outer[308] = (-5.0, 0.0, -5 / 8), (5.0, 0.0, 5 / 8)
+    probes = {1: (2.0, 0.25 + 2 ** -10, True), 2: (2.0, 0.25, False),  # on the slit
+              3: (2.0, 0.0, False), 5: (-3.5, -0.4, True), 6: (5.0, 5.0, False),
+              7: (-5.0, 5.0, False), 8: (4.75, 0.6, True), 9: (-4.75, -0.6, False)}
+    for i, (px, pz, _above) in probes.items():
+        outer[i] = (px, 7.0, pz)
+    got = mp.above_slit(outer)
+    for i, (_px, _pz, above) in probes.items():
+        assert got[i] == above, i
+    assert got[list(mp.UPPER_LIP_INNER[1:-1])].all()
+    assert not got[list(mp.LOWER_LIP_INNER)].any() and not got[[78, 308]].any()
+    assert not got[400]  # 100 is past the corners
