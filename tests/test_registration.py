@@ -632,6 +632,8 @@ def test_candidate_poses_lay_a_flat_scan_on_a_flat_skin_in_every_turn():
     poses = reg.candidate_poses(scan, skin, np.tile([0, 0, 1.0], (len(skin), 1)))
     anchors = reg.spread(skin, 0.02)
     assert len(poses) == len(anchors) * 24 == 36 * 24
+    # the search takes each skin point's best of its own 24 (both signs, 12 turns)
+    assert reg.POSES_PER_ANCHOR == len(poses) // len(anchors)
     moved = np.einsum("kij,nj->kni", poses[:, :3, :3], scan) + poses[:, None, :3, 3]
     assert np.abs(moved[..., 2]).max() < 1e-12
     centre = scan[np.argmin(np.linalg.norm(scan - scan.mean(axis=0), axis=1))]
@@ -869,12 +871,13 @@ def test_the_similarity_part_of_a_mirror_turns_its_least_stretched_axis():
 
 def test_pairs_nearer_than_1e_9_of_their_spread_share_a_point():
     """Two of the pairs' points 1e-12 or 1.5e-10 apart (spread 0.2, the limit 2e-10): one
-    point, refused; 1e-9 apart (5 times the limit, a fifth of 1e-9 / 0.2): distinct, kept."""
+    point, refused; 3e-10 (1.5 times the limit) or 1e-9 apart (5 times the limit, a fifth
+    of 1e-9 / 0.2): distinct, kept."""
     reg = core.registration
     p = np.array([[0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0], [0, 0, 0.05],
                   [0, 0, 0.05]])
     # (the spread is across the points, per axis: 0.2 here, not a point's own 0.1)
-    for gap, refused in ((1e-12, True), (1.5e-10, True), (1e-9, False)):
+    for gap, refused in ((1e-12, True), (1.5e-10, True), (3e-10, False), (1e-9, False)):
         q = p.copy()
         q[5, 0] += gap
         if refused:
@@ -963,6 +966,20 @@ def test_candidate_poses_lay_the_scans_flattest_axis_on_the_skins_outward_normal
                                    atol=1e-12)
         np.testing.assert_allclose(r[:, 1] @ axis, np.broadcast_to([0, 0, -up],
                                                                    r[:, 1, :, 0].shape), atol=1e-12)
+
+
+def test_candidate_poses_start_with_the_scans_long_axis_along_the_skin_frames_first():
+    """Turn 0 of each skin point lays the scan's longest axis (its local x: the patch is 4
+    cm by 3.5) on the skin frame's first axis: on a skin facing +z, -y (e_x x e_z); the
+    other turns follow it 30 degrees apart (the whole set as turned 90 degrees is not)."""
+    reg = core.registration
+    skin, scan = _flat_skin_and_scan(11, 0.015)
+    long_axis = known_similarity()[:3, 0] / 1.37
+    poses = reg.candidate_poses(scan, skin, np.tile([0, 0, 1.0], (len(skin), 1)))
+    r = poses[:, :3, :3].reshape(-1, 2, 12, 3, 3)
+    first = np.abs(r[:, :, 0] @ long_axis)
+    np.testing.assert_allclose(first, np.broadcast_to([0.0, 1.0, 0.0], first.shape),
+                               atol=1e-12)
 
 
 def test_pairs_exactly_1e_9_of_the_spread_apart_share_a_point():

@@ -57,6 +57,10 @@ def test_extent_crop_and_region_by_hand():
     reg = s._region(tall, 0.0, None)
     assert reg.estimated_faces == 2 * (2 * 4 + 4 * 8)
     assert reg.slices == slice(s.SLAB_SLICES - 3, s.SLAB_SLICES + 3)
+    # a block from a slab's first slice: its face on the border counted once too
+    tall[:] = -1000
+    tall[s.SLAB_SLICES:s.SLAB_SLICES + 4, 1:3, 1:3] = 1000
+    assert s._region(tall, 0.0, None).estimated_faces == 2 * (2 * 4 + 4 * 8)
 
 
 def test_body_region_fine_picks_its_voxels():
@@ -611,3 +615,152 @@ def test_specks_alone_are_no_surface_and_say_so():
     with pytest.raises(err, match=r"speck: no bone surface at 0 HU$"):
         core.progress.run(s.iso_surface(core.volume.Volume(hu, affine, "speck"), 0.0, "bone",
                                         outer_only=False, target_faces=0))
+
+
+# -- issue 18, more parts by hand ----------------------------------------------------------
+
+def test_the_head_is_found_near_the_axis_off_the_middle_of_the_scan():
+    """The frames' case 10 columns right of the scan's middle, in a scan 40 wide: the
+    body's axis is at row 9.5, column 19.5, and the head (columns 18-21) lies on it;
+    the left frame (columns 10-11) lies within 6 blocks of row 9.5, column 9.5, not of
+    the axis."""
+    s = core.surfaces
+    solid = np.zeros((6, 20, 40), bool)
+    solid[:, :, 10:30] = _frames_case()
+    want = np.zeros_like(solid)
+    want[:, 8:12, 18:22] = True
+    want[5] = solid[5]
+    want[3:5] |= solid[3:5]  & ~want[3:5]
+    np.testing.assert_array_equal(s._hung_from_the_head(solid, True, 10.0), want)
+
+
+def test_enclosed_air_filled_is_counted_once():
+    s = core.surfaces
+    hu = np.full((12, 12, 12), -1000, np.int16)
+    hu[2:10, 2:10, 2:10] = 1000
+    hu[5:7, 5:7, 5:7] = -1000  # 2 x 2 x 2 of air inside
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "box")
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "skin", outer_only=True, target_faces=0))
+    assert surf.stats["enclosed_air_voxels_filled"] == 8
+
+
+def test_blocks_on_the_scans_far_edges_count_only_their_voxels():
+    s = core.surfaces
+    affine = np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]]
+    for half, solid in ((True, False), (False, True)):
+        hu = np.full((16, 16, 17), -1000, np.int16)  # the last column's blocks: 4 voxels
+        hu[4:12:2 if half else 1, 4:12, 16] = 0
+        got = s.body_region(core.volume.Volume(hu, affine, "edge"), -300.0)
+        assert (got is not None) == solid
+        hu = np.full((17, 16, 16), -1000, np.int16)  # the last slice's blocks
+        hu[16, 4:12, 4:12:2 if half else 1] = 0
+        got = s.body_region(core.volume.Volume(hu, affine, "edge"), -300.0)
+        assert (got is not None) == solid
+
+
+def test_one_enclosed_pocket_alone_is_filled():
+    """A crop all above the threshold but one voxel (a scan's edge): its one air piece is
+    enclosed, and filled."""
+    s = core.surfaces
+    f = np.full((1, 5, 5), 500.0, np.float32)
+    f[0, 2, 2] = -800.0
+    assert s._fill_enclosed_air(f, 100.0, s._Buffers()) == 1 and f[0, 2, 2] == 101.0
+
+
+def test_an_open_sheet_far_away_encloses_nothing():
+    """Volumes about each piece's own centre: a flat square at z = 100 encloses 0 (about
+    the origin its triangles would span 2 x 2 x 100 / 3); a closed cube still its own."""
+    s = core.surfaces
+    v = np.array([[0, 0, 100.0], [2, 0, 100], [2, 2, 100], [0, 2, 100]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_allclose(s.signed_volumes(v, f, np.zeros(2, np.int64), 1), [0.0],
+                               atol=1e-12)
+    cv, cf = _cube(lo=5.0, side=2.0)
+    both_v, both_f = np.concatenate([v, cv]), np.concatenate([f, cf + 4])
+    lab = np.r_[np.zeros(2, np.int64), np.ones(12, np.int64)]
+    np.testing.assert_allclose(s.signed_volumes(both_v, both_f, lab, 2), [0.0, 8.0],
+                               atol=1e-12)
+
+
+def test_the_progress_moves_through_the_stages():
+    """Two slabs: found the region (0), marching cubes from 2% to 45% (each slab at its
+    share), removing small pieces at 45%, decimating at 50%, done."""
+    s = core.surfaces
+    n = 2 * s.SLAB_SLICES + 5
+    hu = np.full((n, 12, 10), -1000, np.int16)
+    hu[3:n - 3, 3:9, 3:7] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "block")
+    seen = []
+    core.progress.run(s.iso_surface(vol, 0.0, "block", outer_only=False, target_faces=0),
+                      seen.append)
+    assert [p.fraction for p in seen] == pytest.approx([0.0, 0.02, 0.235, 0.45, 0.5, 1.0],
+                                                       abs=1e-12)
+    assert seen[3].message.startswith("block: removing small pieces from ")
+
+
+class _Worker:
+    """A decimation worker in this process: never ready before it is asked; ``dies``
+    makes every result None, as a worker that ended."""
+
+    def __init__(self, dies=False, decimates=True):
+        self.dies, self.decimates, self.sent = dies, decimates, []
+
+    def submit(self, verts, faces, reduction):
+        self.sent.append((verts, faces, reduction))
+        return True
+
+    @property
+    def waiting(self):
+        return len(self.sent)
+
+    def ready(self):
+        return False
+
+    def result(self):
+        v, f, reduction = self.sent.pop(0)
+        if self.dies:
+            return None
+        return core.decimation.simplify(v, f, reduction) if self.decimates else (v, f[:1])
+
+
+def test_chunks_of_100000_triangles_and_at_most_two_at_the_worker():
+    s = core.surfaces
+    worker = _Worker(decimates=False)
+    chunks = s._Chunks(np.eye(4) * 0.001, 1, 10 ** 7, np.zeros(3), worker)
+    tri = np.tile(np.array([[0, 1, 2]], np.int32), (50000, 1))
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    chunks.add(v, tri, 5)
+    assert not worker.sent and not chunks.done  # 50,000: pending
+    held = []
+    for k in range(7):
+        chunks.add(v + 10 * k, tri, 5 + k)  # 100,000 with the one before: a chunk
+        held.append(worker.waiting)
+    assert held == [1, 1, 2, 2, 2, 2, 2]
+
+
+def test_a_worker_that_dies_leaves_its_chunks_decimated_here_alike():
+    """The chunks a dead worker held are decimated in this process to the same share: the
+    surface as without a worker (the ball at 300 triangles: its chunk decimated first)."""
+    s = core.surfaces
+    right = np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]]
+    z, y, x = np.mgrid[:24, :24, :24].astype(np.float32) - 11.5
+    hu = np.where(np.sqrt(x * x + y * y + z * z) < 8.0, 1000, -1000).astype(np.int16)
+    vol = core.volume.Volume(hu, right, "ball")
+    alone = core.progress.run(s.iso_surface(vol, 0.0, "ball", outer_only=False,
+                                            target_faces=300))
+    for worker in (_Worker(), _Worker(dies=True)):
+        got = core.progress.run(s.iso_surface(vol, 0.0, "ball", outer_only=False,
+                                              target_faces=300, worker=worker))
+        assert worker.sent == []
+        np.testing.assert_array_equal(got.faces, alone.faces)
+        np.testing.assert_array_equal(got.vertices, alone.vertices)
+
+
+def test_a_plate_34_mm_thick_is_no_couch_and_32_is():
+    """Thinner than 30 mm, to the 2 mm blocks: the opening's window is 17 blocks (34 mm),
+    so a plate of 16 blocks is a couch and one of 17 is not (it stays the body's)."""
+    s = core.surfaces
+    for thick, couch in ((32, True), (34, False)):
+        vol, mid = _plate_case(160, thick=thick)
+        full = s.body_region(vol, -300.0).fine(0, 19, slice(0, 90 + thick), slice(0, 180))
+        assert full[10, 75, 15] == (not couch) and full[10, 40, mid], thick
