@@ -699,6 +699,23 @@ def test_a_scan_in_place_stays_and_a_noisy_one_is_refused_with_the_figures(head_
         reg.register_scan(v[:9], *head_skin, name="few.ply")
 
 
+def test_the_residual_is_the_trimmed_rms_of_the_final_pose(head_skin):
+    """The scan in place, each point moved out by its own 0 to 1 mm (evenly spread): the
+    final ICP centres the spread (+-0.5 mm), and the residual keeps the best 80% of it,
+    +-0.4 mm: an RMS of 0.4 / sqrt(3) = 0.231 mm (measured 0.225; trimming 40% would
+    give 0.166)."""
+    import scan_cases as sc
+
+    v, _f = sc.face_scan(120, 60, upper_only=True)
+    n = len(v)
+    out = v - sc.SKIN_CENTRE
+    up = (np.arange(n) * 7919 % n) / n * 0.001  # 0 .. 1 mm, shuffled
+    r = core.registration.register_scan(v + up[:, None] * out / np.linalg.norm(
+        out, axis=1, keepdims=True), *head_skin, name="scan")
+    assert r.start == "from where it was"
+    assert r.residual == pytest.approx(0.225e-3, abs=0.01e-3)
+
+
 def test_the_annotations_resolve():
     assert_annotations_resolve(core.registration)
 
