@@ -65,6 +65,11 @@ def test_the_topology_fingerprint_ignores_order_and_sees_a_flipped_edge():
     assert lmk.topology_fingerprint(6, quads) == lmk.topology_fingerprint(6, same)
     assert lmk.topology_fingerprint(6, quads) != lmk.topology_fingerprint(6, flipped)
     assert lmk.topology_fingerprint(6, quads) != lmk.topology_fingerprint(7, quads)
+    # the same corners in each place of the faces, other edges (0-4, not 0-1)
+    assert lmk.edges_crc(np.array([[0, 1, 2], [3, 4, 5]])) != lmk.edges_crc(
+        np.array([[0, 4, 2], [3, 1, 5]]))
+    assert lmk.edges_crc(np.array([[0, 1, 2], [3, 4, 5]]).ravel()) == lmk.edges_crc(
+        np.array([[5, 3, 4], [2, 1, 0]]))  # flat, as foreach_get gives it; either winding
 
 
 def test_groups_give_sites_by_their_weighted_vertices_and_sides():

@@ -764,3 +764,37 @@ def test_a_plate_34_mm_thick_is_no_couch_and_32_is():
         vol, mid = _plate_case(160, thick=thick)
         full = s.body_region(vol, -300.0).fine(0, 19, slice(0, 90 + thick), slice(0, 180))
         assert full[10, 75, 15] == (not couch) and full[10, 40, mid], thick
+
+
+def test_volumes_of_more_triangles_than_one_block():
+    """signed_volumes sums 2^18 triangles at a time: 21,846 cubes of side 1, 2, 3 (262,152
+    triangles, 8 past a block) each enclose side^3."""
+    s = core.surfaces
+    count = 21846
+    v, f = _cube(side=1.0)
+    sides = 1.0 + np.arange(count) % 3
+    verts = (v[None] * sides[:, None, None] + 10.0 * np.arange(count)[:, None, None])
+    faces = f[None] + 8 * np.arange(count)[:, None, None]
+    labels = np.repeat(np.arange(count), 12)
+    got = s.signed_volumes(verts.reshape(-1, 3), faces.reshape(-1, 3), labels, count)
+    assert len(labels) == 2 ** 18 + 8
+    np.testing.assert_allclose(got, sides ** 3, rtol=1e-9)
+
+
+def test_pieces_are_kept_down_to_a_500th_of_the_largest_by_default():
+    """A plate of 78 x 100 voxels and one of 4 x 4 beside it: the small one's triangles
+    are between 1/500 and 1/250 of the large one's, and it stays (the default share is
+    0.002); at 0.004 it goes."""
+    s = core.surfaces
+    hu = np.full((5, 100, 104), -1000, np.int16)
+    hu[2, 2:80, 2:102] = 1000
+    hu[2, 90:94, 10:14] = 1000
+    vol = core.volume.Volume(hu, np.diag([0.001, 0.001, 0.001, 1.0])[[2, 1, 0, 3]], "plates")
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "bone", outer_only=False,
+                                           target_faces=0))
+    n, labels = s._components(len(surf.vertices), surf.faces)
+    sizes = np.sort(np.bincount(labels))
+    assert n == 2 and 0.002 < sizes[0] / sizes[1] < 0.004 and surf.stats["pieces_removed"] == 0
+    surf = core.progress.run(s.iso_surface(vol, 0.0, "bone", outer_only=False,
+                                           target_faces=0, min_piece_fraction=0.004))
+    assert surf.stats["pieces_removed"] == 1 and len(surf.faces) == sizes[1]
