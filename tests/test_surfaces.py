@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import SIEMENS_DICOM, core
+from conftest import SIEMENS_DICOM, assert_annotations_resolve, core
 
 
 def edges_shared_twice(faces):
@@ -798,3 +798,7 @@ def test_pieces_are_kept_down_to_a_500th_of_the_largest_by_default():
     surf = core.progress.run(s.iso_surface(vol, 0.0, "bone", outer_only=False,
                                            target_faces=0, min_piece_fraction=0.004))
     assert surf.stats["pieces_removed"] == 1 and len(surf.faces) == sizes[1]
+
+
+def test_the_annotations_resolve():
+    assert_annotations_resolve(core.surfaces)
