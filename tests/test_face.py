@@ -126,6 +126,8 @@ def face_state(face):
     return (*polygons(face.data), md().uv_array(face.data), [vg.name for vg in face.vertex_groups])
 
 
+@pytest.mark.slow
+@pytest.mark.real_blender
 @needs_siemens
 def test_mediapipe_face_adapted_onto_the_ct_skin(bpy_scene, siemens_face):
     bpy = bpy_scene
@@ -155,6 +157,8 @@ def test_mediapipe_face_adapted_onto_the_ct_skin(bpy_scene, siemens_face):
     assert face.data.shape_keys is None
 
 
+@pytest.mark.slow
+@pytest.mark.real_blender
 @needs_siemens
 def test_thickness_at_the_landmarks_is_the_cts_own(bpy_scene, siemens_face):
     """The tissue at each landmark against the CT measured skin-to-bone along the skin's
@@ -428,6 +432,8 @@ def test_a_partial_scan_in_a_random_pose_covers_only_where_it_is(bpy_scene, siem
     assert np.median(error) < 0.002 and np.percentile(error, 95) < 0.0035
 
 
+@pytest.mark.slow
+@pytest.mark.real_blender
 @needs_siemens
 def test_a_ply_scan_in_the_cts_frame_stays_and_gives_its_vertex_colours(bpy_scene, siemens_face,
                                                                         tmp_path):
@@ -477,6 +483,8 @@ def test_the_siemens_scan_registers_from_any_pose_by_the_search_alone(bpy_scene,
         assert err.max() < 0.001 * MM  # measured 0.00005 mm both
 
 
+@pytest.mark.slow
+@pytest.mark.real_blender
 @needs_siemens
 def test_thickness_report_in_the_panel_and_in_files(bpy_scene, siemens_face, tmp_path):
     import json
@@ -503,6 +511,8 @@ def test_thickness_report_in_the_panel_and_in_files(bpy_scene, siemens_face, tmp
     assert "vertex groups" in s.thickness_report and len(s.thickness_rows) == 1
 
 
+@pytest.mark.slow
+@pytest.mark.real_blender
 @needs_siemens
 def test_bad_input_leaves_the_scene_as_it_was(bpy_scene, siemens_face, tmp_path):
     bpy = bpy_scene

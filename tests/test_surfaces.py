@@ -566,6 +566,7 @@ def test_memory_stays_near_the_volume(phantom_volume):
     assert peak < 3 * phantom_volume.hu.nbytes, peak / phantom_volume.hu.nbytes
 
 
+@pytest.mark.slow
 @pytest.mark.data(SIEMENS_DICOM)
 def test_real_siemens_phantom_surfaces():
     result = core.progress.run(core.ct_import.import_ct(str(SIEMENS_DICOM)))
