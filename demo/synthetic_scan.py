@@ -92,10 +92,11 @@ def make_scan(ext, skin_vertices: np.ndarray, skin_faces: np.ndarray, folder: pa
     keep = (p[:, 1] < tip[1] + 0.14) & (p[:, 2] > tip[2] - 0.13)
     if upper_only:
         keep &= p[:, 2] > tip[2] - 0.02
-    for side in (-1.0, 1.0):  # the eyes: 32 mm to each side of the nose, 35 mm above its tip
-        eye = np.array([tip[0] + side * 0.032, tip[2] + 0.035])
+    if eye_holes > 0:  # the eyes: 32 mm to each side of the nose, 35 mm above its tip
         front = p[:, 1] < tip[1] + 0.06
-        keep &= ~(front & (np.hypot(*(p[:, [0, 2]] - eye).T) < eye_holes))
+        for side in (-1.0, 1.0):
+            eye = np.array([tip[0] + side * 0.032, tip[2] + 0.035])
+            keep &= ~(front & (np.hypot(*(p[:, [0, 2]] - eye).T) < eye_holes))
     v, f = _compact(v, f[keep])
     # Re-meshed: every triangle split in four, then simplified to another count, so no
     # vertex and no triangle is the CT skin's.

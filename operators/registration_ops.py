@@ -13,6 +13,7 @@ from ..scene.meshes import (
     mesh_triangles,
     mesh_vertices,
     object_mode,
+    to_world,
     world_vertices,
 )
 from ..scene.roles import distinct, mesh_object
@@ -251,8 +252,7 @@ class FACETISSUE_OT_register_scan(bpy.types.Operator):
         pairs = None
         if self.pairs_file:
             local, ct_mm = read_pairs(bpy.path.abspath(self.pairs_file), "scan")
-            m = np.array(scan.matrix_world)
-            pairs = (local @ m[:3, :3].T + m[:3, 3], ct_mm / 1000.0)
+            pairs = (to_world(scan, local), ct_mm / 1000.0)
         result = reg.register_scan(before, world_vertices(s.ct_skin),
                                    mesh_triangles(s.ct_skin.data), name=scan.name, pairs=pairs,
                                    iterations=self.iterations)

@@ -122,6 +122,20 @@ def import_skin_scan(bpy, s, folder, fmt="obj", **options):
     return path
 
 
+def reflectance_and_uvs(image, face):
+    """The image's (H, W, 3) colours (float64) and each face vertex's UV (a seam's vertex
+    takes one of its corners')."""
+    w, h = image.size
+    px = np.empty(w * h * 4, np.float32)
+    image.pixels.foreach_get(px)
+    me = face.data
+    corner_vertex = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", corner_vertex)
+    vertex_uv = np.zeros((len(me.vertices), 2))
+    vertex_uv[corner_vertex] = md().uv_array(me)
+    return px.reshape(h, w, 4)[..., :3].astype(np.float64), vertex_uv
+
+
 def face_state(face):
     return (*polygons(face.data), md().uv_array(face.data), [vg.name for vg in face.vertex_groups])
 
@@ -241,14 +255,8 @@ def test_a_scan_registers_the_face_adapts_and_takes_its_colour(bpy_scene, siemen
     assert bpy.ops.facetissue.transfer_reflectance(resolution=1024) == {'FINISHED'}
     image = bpy.data.images["FT Reflectance"]
     assert tuple(image.size) == (1024, 1024) and image.packed_file is not None
-    px = np.empty(1024 * 1024 * 4, np.float32)
-    image.pixels.foreach_get(px)
-    px = px.reshape(1024, 1024, 4)[..., :3].astype(np.float64)
+    px, vertex_uv = reflectance_and_uvs(image, s.face)
     me = s.face.data
-    corner_vertex = np.empty(len(me.loops), np.int32)
-    me.loops.foreach_get("vertex_index", corner_vertex)
-    vertex_uv = np.zeros((len(me.vertices), 2))
-    vertex_uv[corner_vertex] = m.uv_array(me)
     rf = core("reflectance")
     colours = module("scene.face").scan_colours(scan)
     sv = m.world_vertices(scan)
@@ -414,15 +422,8 @@ def test_a_partial_scan_in_a_random_pose_covers_only_where_it_is(bpy_scene, siem
           "uncovered vertices")
     assert right_in >= 0.98 and right_out >= 0.98  # measured 100% and 100% (the goal 90%)
 
-    image = bpy.data.images["FT Reflectance"]
-    px = np.empty(1024 * 1024 * 4, np.float32)
-    image.pixels.foreach_get(px)
-    px = px.reshape(1024, 1024, 4)[..., :3]  # a byte image: sRGB, as the file's colours
-    me = s.face.data
-    corner_vertex = np.empty(len(me.loops), np.int32)
-    me.loops.foreach_get("vertex_index", corner_vertex)
-    vertex_uv = np.zeros((len(me.vertices), 2))
-    vertex_uv[corner_vertex] = m.uv_array(me)
+    # a byte image: sRGB, as the file's colours
+    px, vertex_uv = reflectance_and_uvs(bpy.data.images["FT Reflectance"], s.face)
     texel = np.clip((vertex_uv[inner] * 1024).astype(int), 0, 1023)
     got = px[texel[:, 1], texel[:, 0]]
     error = np.abs(got - np.array(colour_truth)).max(axis=1)[covered]

@@ -39,6 +39,15 @@ def reg_scene(bpy_scene, phantom_import):
     return bpy, used, m
 
 
+def placement_error(world, truth, label):
+    """(median, 95th percentile) in metres of the registered vertices from their truth,
+    printed in mm."""
+    err = np.linalg.norm(world - truth, axis=1)
+    median, p95 = float(np.median(err)), float(np.percentile(err, 95))
+    print(f"{label}: error median {median * 1000:.4f}, 95% {p95 * 1000:.4f} mm")
+    return median, p95
+
+
 def add_pairs(bpy, used, picks):
     for i in picks:
         assert bpy.ops.facetissue.landmark_add(source_index=int(i),
@@ -328,11 +337,9 @@ def test_a_binary_ply_in_metres_y_up_turned_with_a_hole_and_a_loose_piece(head_s
     world = md.world_vertices(scan)
     local = md.mesh_vertices(scan.data).astype(np.float64)
     truth = (local - shift) @ r  # back to the CT
-    err = np.linalg.norm(world - truth, axis=1)
-    print(f"binary PLY: error median {np.median(err) * 1000:.4f}, 95% "
-          f"{np.percentile(err, 95) * 1000:.4f} mm")
+    median, p95 = placement_error(world, truth, "binary PLY")
     # measured 0.0020 / 0.0029 mm, in bpy 5.0 and Blender 4.3 alike (the goal 0.3 / 0.6)
-    assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0035e-3
+    assert median < 0.0026e-3 and p95 < 0.0035e-3
 
 
 def test_a_scan_registers_from_pairs_in_a_csv(head_scene, tmp_path):
@@ -368,11 +375,9 @@ def test_a_scan_registers_from_pairs_in_a_csv(head_scene, tmp_path):
     assert bpy.ops.facetissue.register_scan(pairs_file=str(pairs)) == {'FINISHED'}
     print(s.scan_report)
     assert "from 4 pairs" in s.scan_report
-    err = np.linalg.norm(md.world_vertices(s.scan) - v, axis=1)
-    print(f"from pairs: error median {np.median(err) * 1000:.4f}, 95% "
-          f"{np.percentile(err, 95) * 1000:.4f} mm")
+    median, p95 = placement_error(md.world_vertices(s.scan), v, "from pairs")
     # measured 0.0032 / 0.0046 mm (the goal 0.3 / 0.6)
-    assert np.median(err) < 0.004e-3 and np.percentile(err, 95) < 0.006e-3
+    assert median < 0.004e-3 and p95 < 0.006e-3
 
 
 @pytest.mark.slow  # measured 5.5 s (49 s before the search was sped up): it all runs
@@ -420,11 +425,9 @@ def test_a_textured_obj_in_mm_facing_away_upper_face_only(head_scene, tmp_path):
     truth = (file_xyz - shift) @ r / 1000
     assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
     print(s.scan_report)
-    err = np.linalg.norm(md.world_vertices(s.scan) - truth, axis=1)
-    print(f"textured OBJ: error median {np.median(err) * 1000:.4f}, 95% "
-          f"{np.percentile(err, 95) * 1000:.4f} mm")
+    median, p95 = placement_error(md.world_vertices(s.scan), truth, "textured OBJ")
     # measured 0.0020 / 0.0027 mm, in bpy 5.0 and Blender 4.3 alike (the goal 0.3 / 0.6)
-    assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0033e-3
+    assert median < 0.0026e-3 and p95 < 0.0033e-3
 
 
 # STL and glTF: formats that split the surface (STL every triangle, glTF at UV seams; a
@@ -520,11 +523,9 @@ def test_a_split_scan_registers_from_a_random_pose_and_unit(head_scene, tmp_path
     assert bpy.ops.facetissue.register_scan() == {'FINISHED'}
     print(s.scan_report)
     assert "global search" in s.scan_report
-    err = np.linalg.norm(md.world_vertices(s.scan) - truth, axis=1)
-    print(f"{kind} in {unit}: error median {np.median(err) * 1000:.4f}, 95% "
-          f"{np.percentile(err, 95) * 1000:.4f} mm")
+    median, p95 = placement_error(md.world_vertices(s.scan), truth, f"{kind} in {unit}")
     # measured 0.0021 / 0.0030 (STL), 0.0019 / 0.0030 mm (glTF), in bpy 5.0 and Blender 4.3
-    assert np.median(err) < 0.0026e-3 and np.percentile(err, 95) < 0.0036e-3
+    assert median < 0.0026e-3 and p95 < 0.0036e-3
 
 
 @pytest.mark.parametrize("kind", ["glb", "stl", "obj"])

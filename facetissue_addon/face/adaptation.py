@@ -162,10 +162,15 @@ def edge_ratios(before: np.ndarray, after: np.ndarray, edges: np.ndarray) -> np.
 SLIVER = 0.01  # of the median triangle area: a triangle this thin has no orientation to keep
 
 
+def _area_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(F, 3) each triangle's normal, twice its area long."""
+    p = vertices[triangles]
+    return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+
+
 def slivers(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(F,) bool: triangles of less than SLIVER of the median area (a decimated mesh's)."""
-    p = vertices[triangles]
-    area = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    area = np.linalg.norm(_area_normals(vertices, triangles), axis=1)
     return area < SLIVER * np.median(area)
 
 
@@ -173,22 +178,15 @@ def flipped_triangles(before: np.ndarray, after: np.ndarray, triangles: np.ndarr
                       skip_slivers: bool = False) -> np.ndarray:
     """(F,) bool: triangles whose normal points against the same triangle's before;
     ``skip_slivers``: not the slivers (whose normal is noise)."""
-    def normals(v):
-        p = v[triangles]
-        return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-
-    flipped = np.einsum("ij,ij->i", normals(before), normals(after)) <= 0
+    flipped = np.einsum("ij,ij->i", _area_normals(before, triangles),
+                        _area_normals(after, triangles)) <= 0
     return flipped & ~slivers(before, triangles) if skip_slivers else flipped
 
 
 def turn_cosines(before: np.ndarray, after: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(F,) the cosine of the angle each triangle's normal turned through; -1 for a
     triangle with no area on either side (it has no orientation left)."""
-    def normals(v):
-        p = v[triangles]
-        return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-
-    a, b = normals(before), normals(after)
+    a, b = _area_normals(before, triangles), _area_normals(after, triangles)
     size = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
     return np.divide(np.einsum("ij,ij->i", a, b), size, out=np.full(len(size), -1.0),
                      where=size > 0)
