@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 
@@ -255,9 +256,10 @@ def tree_nearest(tree) -> Nearest:
         # BVHTree answers one point at a time: plain tuples in and out keep the loop to
         # the queries (numpy rows made into Vectors, one by one, cost as much again)
         found = [tree.find_nearest(p)[:2] for p in points.tolist()]
-        if not found:
-            return np.empty_like(points), np.empty_like(points)
-        out = np.array(found, np.float64)  # (K, 2, 3): locations, normals
+        # read as one stream of floats: numpy takes a list of Vector pairs apart six
+        # times slower
+        out = np.fromiter(chain.from_iterable(chain.from_iterable(found)), np.float64,
+                          6 * len(found)).reshape(-1, 2, 3)  # locations, normals
         return out[:, 0], out[:, 1]
 
     return nearest
