@@ -1,5 +1,6 @@
 """Bone segments: the soft-tissue prediction of a chin advanced 6 mm, against one sparse
-direct solve (factorise and solve) of the same model's Hessian, measured in the same run.
+direct solve (scipy's SuperLU: assemble, factorise and solve) of the same model's
+Hessian, measured in the same run.
 
     .venv/bin/python bench/bench_segments.py [--face 800]
 
@@ -45,8 +46,10 @@ def main():
     print(f"tissue: {ms.n:,} face vertices, {len(ms.positions):,} nodes ({sim.dofs:,} DOFs); "
           f"chin segment {len(chin.vertices)} vertices")
     rhs = np.random.default_rng(0).normal(size=sim.dofs)
-    # the peer: a sparse direct solve of the model's rest Hessian (factorise, then solve)
-    t_factor = best_of(lambda: sim.factorise(sim.x0, np.zeros(0)).solve(rhs))
+    # the peer: scipy's sparse direct solve (SuperLU) of the model's rest Hessian
+    # (assemble, factorise, then solve)
+    t_factor = best_of(lambda: core.cholesky.factor_spd(
+        sim.hessian(sim.x0, np.zeros(0)), "SUPERLU").solve(rhs))
     last = {}
 
     def cold():

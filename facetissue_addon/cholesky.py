@@ -1,9 +1,9 @@
 """Sparse factorisations of the symmetric positive definite systems Face Tissue solves:
-the exo-surface's biharmonic fill and the adaptation's bending system by CHOLMOD, the
-tissue's Hessian by SuperLU (``simulation.Simulation.factorise`` says why).
+the exo-surface's biharmonic fill, the adaptation's bending system and the tissue's
+Hessian.
 
 CHOLMOD's supernodal Cholesky (SuiteSparse, through cvxopt's wheel) where it is
-installed: a third of SuperLU's time on a 110k-unknown fill, half on the tissue's
+installed: a third of SuperLU's time on a 110k-unknown fill and on the tissue's
 21,672-DOF Hessian. Elsewhere, or for a matrix CHOLMOD finds not positive definite,
 SuperLU in its symmetric mode (scipy), which gives the same solutions to round-off.
 """
