@@ -441,7 +441,14 @@ def test_rigid_motion_is_exactly_invariant():
     moved = move.apply(ms.positions)
     e, g, _c = sim.energy(moved, np.zeros(0), gradient=True)
     assert abs(e) < 1e-15 and np.abs(g).max() < 1e-9
+    # turned 135 degrees: the skin's guard measures each skin triangle's turn from its
+    # rest normal turned with its bone, so it is 1 and costs nothing
+    far = seg.Rigid.about([0.01, 0.0, -0.02], (0.3, 1.0, 0.2), np.radians(135))
+    seg.pose(sim, np.zeros(ms.n, int), [far])
+    np.testing.assert_allclose(sim._skin_turns(far.apply(ms.positions)), 1.0, rtol=1e-12)
+    assert abs(sim.energy(far.apply(ms.positions), np.zeros(0))) < 1e-15
     seg.reset(sim)
+    np.testing.assert_array_equal(sim.skin_normal, sim.skin_rest_normal)
     p = seg.predict(sim, [everything], [move])
     err = np.linalg.norm(p.skin - move.apply(ms.positions[:ms.n]), axis=1).max()
     print(f"rigid 10 deg, 5 mm: the face off rigid by {err / MM:.2g} mm in {p.increments} "

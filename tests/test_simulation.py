@@ -189,6 +189,66 @@ def test_the_gradient_and_hessian_are_the_energys_derivatives():
     np.testing.assert_allclose(assembled, exact, atol=1e-6 * np.abs(exact).max())
 
 
+def test_the_skin_guard_by_hand_and_its_derivatives():
+    """Issue 20: no skin triangle turns over. The skin's guard is the folding guard's
+    barrier on each skin triangle's area along its rest normal over its rest area: on a
+    flat slab (rest normal +z, rest area spacing^2 / 2) that is the triangle's area seen
+    from above, by hand. Its energy, zero above SKIN_GUARD, infinite at 0; its gradient
+    and its exact Hessian by central differences; the factorised Hessian takes its
+    positive part, sum of d2E/ds2 (grad s . v)^2."""
+    sim_mod = core.simulation
+    ms = build(slab(5))
+    sim = sim_mod.Simulation(ms, [], plane_nearest(-0.0005))
+    x = ms.positions.copy()
+    x[12, 0] += 0.0038  # the middle vertex slid 3.8 mm toward the +x neighbours
+    x[12, 2] += 0.002
+
+    def seen_from_above(p, tri):
+        a, b, c = p[tri[0], :2], p[tri[1], :2], p[tri[2], :2]
+        e1, e2 = b - a, c - a
+        return (e1[0] * e2[1] - e1[1] * e2[0]) / 0.004 ** 2  # twice the area each
+
+    s = np.array([seen_from_above(x, tri) for tri in ms.triangles])
+    squeezed = np.flatnonzero(s < sim_mod.SKIN_GUARD)
+    assert len(squeezed) == 2 and np.allclose(s[squeezed], 0.05) and (s > 0).all()
+    assert not sim_mod.inverted_prisms(ms, x).any()
+    np.testing.assert_allclose(sim._skin_turns(x), s, rtol=1e-12)
+    mu, s0 = sim.guard_mu, sim_mod.SKIN_GUARD
+    by_hand = float(np.sum(-mu * (s[squeezed] - s0) ** 2 * np.log(s[squeezed] / s0)))
+    assert sim._skin_guard(x)[0] == pytest.approx(by_hand, rel=1e-12) and by_hand > 0
+    assert sim._skin_guard(ms.positions)[0] == 0.0  # nothing at rest
+    over = x.copy()
+    over[12, 0] += 0.0006  # past its neighbours' edge: those two triangles turned over
+    assert sim._skin_guard(over) is None and sim.energy(over, np.zeros(0)) == np.inf
+    a = np.zeros(0)
+    e, g, contact = sim.energy(x, a, gradient=True)
+    for seed in (1, 2):
+        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-9 * ~ms.fixed[:, None]
+        numeric = (sim.energy(x + dx, a) - sim.energy(x - dx, a)) / 2
+        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
+        want = ((sim.energy(x + dx, a, gradient=True)[1]
+                 - sim.energy(x - dx, a, gradient=True)[1]) / 2)[sim.free].ravel()
+        hv = sim._operator(x, a, contact, None)(dx[sim.free].ravel())
+        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    # the positive part: what the guard adds to the factorised Hessian, against d2E/ds2
+    # by hand times grad s . v by differences of the area seen from above
+    v = np.random.default_rng(3).normal(size=x.shape) * ~ms.fixed[:, None]
+    vf = v[sim.free].ravel()
+    with_guard = vf @ (sim.hessian(x, a, contact) @ vf)
+    sim_mod.SKIN_GUARD = 0.0  # off (the module's constant, read at each call)
+    try:
+        without = vf @ (sim.hessian(x, a, contact) @ vf)
+    finally:
+        sim_mod.SKIN_GUARD = s0
+    eps = 1e-7
+    ds = np.array([(seen_from_above(x + eps * v, ms.triangles[k])
+                    - seen_from_above(x - eps * v, ms.triangles[k])) / (2 * eps)
+                   for k in squeezed])
+    q = s[squeezed] - s0
+    second = mu * (-2 * np.log(s[squeezed] / s0) - 4 * q / s[squeezed] + q * q / s[squeezed] ** 2)
+    assert with_guard - without == pytest.approx(float(np.sum(second * ds ** 2)), rel=1e-5)
+
+
 def test_inverted_prisms_by_hand():
     import dataclasses
 
@@ -577,6 +637,10 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
         solve = sim_mod.steady_state(sim, mus.preset(name), max_iterations=200)
         assert solve.converged, name
         assert not sim_mod.inverted_prisms(ms, solve.positions).any(), name
+        # issue 20: no skin triangle turns over (mouthSmileLeft turned one 90.5 degrees
+        # before the skin's guard)
+        flips = core.segments.flipped_triangles(ms.positions[:ms.n], solve.skin, ms.triangles)
+        assert not flips.any(), name
         assert np.array_equal(solve.positions[ms.fixed], ms.positions[ms.fixed])
         results[name] = (solve.skin - ms.positions[:ms.n]) / MM
         print(f"{name}: {solve.iterations} Newton steps, largest skin move "
@@ -662,7 +726,12 @@ class _Quadratic:
     def _ratios(self, x):
         return x[:, 1:2].copy()
 
-    def energy(self, x, a, load, gradient, inertia):
+    skin = False  # a skin triangle's turn the third axis
+
+    def _skin_turns(self, x):
+        return x[:, 2].copy() if self.skin else np.ones(0)
+
+    def energy(self, x, a, load, gradient, inertia, parts=None):
         self.asked.append(gradient)
         e = 0.5 * float(x[0, 0] ** 2)
         return (e, "gradient", "contact") if gradient else e
@@ -684,7 +753,7 @@ def test_the_line_search_by_hand():
 
     # a full step to 3e-4 short of the mirror point: E falls 3e-4, more than 1e-4 x 2
     t, step, there = run([-(2 - 3e-4), 0, 0])
-    assert t == 1.0 and there[1:] == ("gradient", "contact")
+    assert t == 1.0 and there[1:] == ("gradient", "contact", {})  # {}: the parts kept
     assert there[0] == pytest.approx(0.5 * (1 - 3e-4) ** 2, rel=1e-12)
     np.testing.assert_array_equal(step, [[-(2 - 3e-4), 0, 0]])
     # 1e-4 short: E falls 1e-4, less than 2e-4: halved once (and no gradient asked there)
@@ -708,6 +777,14 @@ def test_the_line_search_by_hand():
     t, step, there = run([-2.5e-7, 0, 0], start=np.array([[0.0, 1.0, 0.0]]))
     assert (t, step, there) == (0.0, None, None)
     assert fake.asked == [True] + [False] * 19
+    # a skin triangle's turn: within the skin's guard (below 0.1) it keeps a quarter of
+    # its own in one step too; above it, it may fall further
+    fake.skin = True
+    t, _step, _there = run([-1.0, 0, -0.07], start=np.array([[1.0, 1.0, 0.08]]))
+    assert t == 0.5  # 0.08 to 0.01: halved, to 0.045
+    t, _step, _there = run([-1.0, 0, -0.69], start=np.array([[1.0, 1.0, 0.8]]))
+    assert t == 1.0  # 0.8 to 0.11: allowed
+    fake.skin = False
 
 
 def test_the_force_scale_by_hand():

@@ -186,6 +186,14 @@ def pose(sim: Simulation, vertex_labels: np.ndarray, transforms) -> None:
         for k, t in enumerate(transforms):
             normal[upper == k] = normal[upper == k] @ t.rotation.T
         sim.lip_normal = normal
+    # the skin's guard: each skin triangle's rest normal turns with its bone, as the flip
+    # test has it (the segment of most of its vertices)
+    lab = np.asarray(vertex_labels)[sim.skin_tris]
+    major = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
+    normal = sim.skin_rest_normal.copy()
+    for k, t in enumerate(transforms):
+        normal[major == k] = normal[major == k] @ t.rotation.T
+    sim.skin_normal = normal
     _pose_muscles(sim, vertex_labels, transforms)
     # a bone triangle across a cut (its bone nodes on different pieces) is torn, no bone:
     # the guard keeps the tissue above it no more (its lower triangle's corners)

@@ -69,6 +69,9 @@ from .muscles import Muscle, MuscleForces, activation_vector
 SKULL_FACTOR = 10.0  # k_c over a node's summed spring stiffness
 FRACTION = 0.25  # of its Jacobian a corner may keep at least, in one step
 GUARD = 0.5  # s_0: the folding guard acts once a corner Jacobian is below this of its rest
+# the skin's guard acts once a skin triangle's area projected on its rest normal (turned
+# with its bone) is below this of its rest area: far past any expression's compression
+SKIN_GUARD = 0.1
 STEP_TOLERANCE = 1e-7  # m: a full Newton step this small has converged (0.1 um)
 FORCE_TOLERANCE = 1e-6  # of the applied forces' sum (muscles, loads): converged
 # a bake's steps: a residual force of 1e-4 of the applied, or a step under 1 um
@@ -239,6 +242,7 @@ class Simulation:
         # between bone segments (``segments.pose``), which is no bone
         self.unguarded = np.zeros(self.guard.shape, bool)
         self.guard_mu = ms.volume_constant * 0.25 * float(np.median(np.abs(ms.rest_volume)))
+        self._skin_guard_setup(ms, x0)
         self.mass = ms.masses
         self.damping = ms.damping
         # the skull: rest signed distances of the free nodes, the depth allowed
@@ -454,6 +458,60 @@ class Simulation:
         second = np.where(on, mu * (-2 * log - 4 * q / s + q * q / s ** 2), 0.0) / rest ** 2
         return energy, wedges, g_j, first, second
 
+    def _skin_guard_setup(self, ms, x0):
+        """The skin triangles the skin's guard keeps from turning over (a prism's skin
+        triangle can turn past 90 degrees while its prism stays proper: a lip's thin
+        inner edge rolls): each one's rest normal and area."""
+        tris = np.asarray(ms.triangles, np.int64)
+        p = x0[tris]
+        normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        area = np.linalg.norm(normal, axis=1)
+        keep = (area > 1e-9 * max(float(area.max(initial=0.0)), 1e-300)) \
+            & ~ms.fixed[tris].all(axis=1)
+        self.skin_tris = tris[keep]
+        self.skin_area = area[keep]
+        self.skin_rest_normal = normal[keep] / area[keep, None]
+        self.skin_normal = self.skin_rest_normal.copy()  # turned with its bone by ``pose``
+
+    def _skin_turns(self, x):
+        """(T,) each guarded skin triangle's area along its rest normal over its rest area
+        (1 at rest, 0 at a right angle, negative when turned over)."""
+        a, b, c = (x[self.skin_tris[:, k]] for k in range(3))
+        return np.einsum("ij,ij->i", np.cross(b - a, c - a), self.skin_normal) / self.skin_area
+
+    def _skin_guard(self, x, derivatives: bool = True):
+        """The skin's guard, the folding guard's barrier on ``_skin_turns``: (energy,
+        active triangles (A,), the turns' gradients (A, 3, 3), dE/ds, d2E/ds2); None once
+        a skin triangle has turned over."""
+        s = self._skin_turns(x)
+        if (s <= 0).any():
+            return None
+        on = np.flatnonzero(s < SKIN_GUARD)
+        s = s[on]
+        q, log = s - SKIN_GUARD, np.log(s / SKIN_GUARD)
+        mu = self.guard_mu
+        energy = mu * float(np.sum(-q * q * log))
+        if not derivatives:
+            return energy, on, None, None, None
+        tris, nrm = self.skin_tris[on], self.skin_normal[on]
+        a, b, c = (x[tris[:, k]] for k in range(3))
+        gb = np.cross(c - a, nrm) / self.skin_area[on, None]
+        gc = np.cross(nrm, b - a) / self.skin_area[on, None]
+        grads = np.stack([-(gb + gc), gb, gc], axis=1)
+        first = -mu * (2 * q * log + q * q / s)
+        second = mu * (-2 * log - 4 * q / s + q * q / s ** 2)
+        return energy, on, grads, first, second
+
+    def _skin_turn_hessians(self, on):
+        """(A, 9, 9): the Hessians of the active skin turns (constant: the turn is
+        bilinear in the triangle's two edges)."""
+        k = -_skew(self.skin_normal[on]) / self.skin_area[on, None, None]  # e1^T K e2
+        edges = np.zeros((len(on), 6, 6))
+        edges[:, :3, 3:] = k
+        edges[:, 3:, :3] = np.swapaxes(k, 1, 2)
+        d = np.kron(np.array([[-1.0, 1.0, 0.0], [-1.0, 0.0, 1.0]]), np.eye(3))  # (6, 9)
+        return np.einsum("ei,aef,fj->aij", d, edges, d)
+
     def _ratios(self, x):
         """(G, 6) the guarded corners' Jacobians over their rest's (1 where unguarded)."""
         s = _corners(x, self.guard, gradient=False) / self.guard_rest
@@ -461,11 +519,13 @@ class Simulation:
         return s
 
     def energy(self, x: np.ndarray, a: np.ndarray, load: np.ndarray | None = None,
-               gradient: bool = False, inertia=None, guarded: bool = True):
+               gradient: bool = False, inertia=None, guarded: bool = True,
+               parts: dict | None = None):
         """Total potential (J) at positions ``x`` (3N, 3) and activations ``a``; with
         ``gradient``, also dE/dx (3N, 3) (zero on fixed nodes) and the skull contacts.
-        ``inertia`` (h, x_n, y): the implicit-Euler terms."""
-        d, length, u, tension, _kt, energy = self._springs(x)
+        ``inertia`` (h, x_n, y): the implicit-Euler terms. ``parts``: a dict to keep the
+        springs, volumes and guard in, for the Hessian at the same ``x``."""
+        d, length, u, tension, kt, energy = self._springs(x)
         if gradient:
             vol, g = wedge_volumes(x, self.ms.wedges, gradient=True)
         else:  # the line search's trials: the energy alone
@@ -478,6 +538,13 @@ class Simulation:
         if guard is None:
             return (np.inf, None, None) if gradient else np.inf
         energy += guard[0]
+        skin = self._skin_guard(x, gradient) if guarded else (0.0, ())
+        if skin is None:
+            return (np.inf, None, None) if gradient else np.inf
+        energy += skin[0]
+        if parts is not None and gradient and guarded:
+            parts.update(springs=(d, length, u, tension, kt), volumes=(vol, g), guard=guard,
+                         skin=skin)
         contact = self._skull(x)
         if contact is not None:
             nodes, depth, _nrm, _w = contact
@@ -506,6 +573,12 @@ class Simulation:
             gg = np.einsum("gc,gcnk->gnk", first, g_j)
             for c in range(3):
                 grad[:, c] += np.bincount(wedges.ravel(), gg[:, :, c].ravel(), len(x))
+        if len(skin[1]):
+            _e, on, grads, first, _second = skin
+            gs = first[:, None, None] * grads
+            for c in range(3):
+                grad[:, c] += np.bincount(self.skin_tris[on].ravel(), gs[:, :, c].ravel(),
+                                          len(x))
         if contact is not None:
             nodes, depth, nrm, _w = contact
             grad[nodes] -= (self.kc[nodes] * depth)[:, None] * nrm
@@ -531,26 +604,36 @@ class Simulation:
         a = activation_vector(self.muscles.muscles, activations)
         return -self.energy(x, a, load, gradient=True, guarded=guarded)[1]
 
-    def _operator(self, x, a, contact, inertia_diag):
+    def _operator(self, x, a, contact, inertia_diag, parts: dict | None = None):
         """The Hessian at ``x`` as a matrix-free product on free DOFs: exact (it may be
         indefinite: conjugate gradients stop at negative curvature). Springs per spring,
-        each wedge's volume and guard terms as one dense 18 x 18 matrix."""
-        d, length, u, tension, kt, _e = self._springs(x)
+        each wedge's volume and guard terms as one dense 18 x 18 matrix. ``parts``: what
+        ``energy`` kept at this ``x``."""
+        wedges = self.ms.wedges
+        if parts:
+            (d, length, u, tension, kt), (vol, g) = parts["springs"], parts["volumes"]
+        else:
+            d, length, u, tension, kt, _e = self._springs(x)
+            vol, g = wedge_volumes(x, wedges, gradient=True)
         geo = tension / np.maximum(length, 1e-15)
         radial = kt - geo
-        wedges = self.ms.wedges
-        vol, g = wedge_volumes(x, wedges, gradient=True)
         gw = self.kv[:, None] * g.reshape(len(wedges), 18)
         # the volume's own curvature, where the volume has changed enough to matter
         excess = self.kv * (vol - self.ms.rest_volume)
         bent = np.flatnonzero(np.abs(vol - self.ms.rest_volume)
                               > 1e-3 * volume_scale(self.ms.rest_volume))
         dense = excess[bent, None, None] * _volume_hessian(x[wedges[bent]])
-        _e, g_wedges, g_j, first, second = self._guard(x)
+        _e, g_wedges, g_j, first, second = parts["guard"] if parts else self._guard(x)
         if len(g_wedges):
             gj = g_j.reshape(len(g_wedges), 6, 18)
             g_dense = np.matmul(np.swapaxes(gj * second[:, :, None], 1, 2), gj)
             g_dense += np.einsum("gc,gcij->gij", first, _corner_hessians(x[g_wedges]))
+        _e, on, s_grads, s_first, s_second = parts["skin"] if parts else self._skin_guard(x)
+        if len(on):
+            s_tris = self.skin_tris[on]
+            g9 = s_grads.reshape(len(on), 9)
+            s_dense = s_second[:, None, None] * g9[:, :, None] * g9[:, None, :] \
+                + s_first[:, None, None] * self._skin_turn_hessians(on)
         _e, _g, hm = self.muscles.energy_gradient(x, a, hessian=True)
         m = len(x)
         free, fixed = self.free, self.ms.fixed
@@ -593,6 +676,10 @@ class Simulation:
                 gv = np.matmul(g_dense, full[g_wedges].reshape(-1, 18, 1))[:, :, 0]
                 for c in range(3):
                     out[:, c] += np.bincount(g_wedges.ravel(), gv[:, c::3].ravel(), m)
+            if len(on):
+                sv = np.matmul(s_dense, full[s_tris].reshape(-1, 9, 1))[:, :, 0]
+                for c in range(3):
+                    out[:, c] += np.bincount(s_tris.ravel(), sv[:, c::3].ravel(), m)
             if lips is not None:
                 rel = np.einsum("ij,ij->i", full[lp[:, 0]] - full[lp[:, 1]], ln)
                 f = (lk * rel)[:, None] * ln
@@ -652,6 +739,10 @@ class Simulation:
             nodes = np.repeat(g_wedges, 6, axis=0)
             gm = _columns(self.slot, nodes, g_j.reshape(-1, 6, 3), self.dofs)
             h = h + gm @ sp.diags(second.ravel()) @ gm.T
+        _e, on, s_grads, _first, s_second = self._skin_guard(x)
+        if len(on):
+            gm = _columns(self.slot, self.skin_tris[on], s_grads, self.dofs)
+            h = h + gm @ sp.diags(s_second) @ gm.T
         lips = self._lips(x)
         if lips is not None:
             on = lips[0]
@@ -733,7 +824,8 @@ class Simulation:
     def _newton(self, solve, x, a, load, inertia, inertia_diag, lu, scale, made,
                 max_iterations):
         scale, tolerance, step_tolerance = scale
-        energy, grad, contact = self.energy(x, a, load, True, inertia)
+        parts = {}  # the springs, volumes and guard at x, for its Hessian
+        energy, grad, contact = self.energy(x, a, load, True, inertia, parts=parts)
         reach = REACH_START
         done = False
         for it in range(max_iterations):
@@ -742,7 +834,7 @@ class Simulation:
             if solve.residual <= tolerance * scale:
                 done = True
                 break
-            matvec = self._operator(x, a, contact, inertia_diag)
+            matvec = self._operator(x, a, contact, inertia_diag, parts)
             tol = min(0.1, np.sqrt(solve.residual / scale))
             p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach)
             solve.linear_iterations += k
@@ -768,8 +860,11 @@ class Simulation:
                 continue
             x += t * step
             # the line search's full step came with its gradient
-            energy, grad, contact = there if there is not None else self.energy(
-                x, a, load, True, inertia)
+            if there is not None:
+                energy, grad, contact, parts = there
+            else:
+                parts = {}
+                energy, grad, contact = self.energy(x, a, load, True, inertia, parts=parts)
             moved = t * float(np.abs(step).max())
             reach = min(max(2.0 * moved, reach), REACH_MAX) if t == 1.0 else max(
                 moved, REACH_START / 4)
@@ -804,18 +899,23 @@ class Simulation:
         if longest > reach:
             step *= reach / longest
             slope *= reach / longest
-        s_now = self._ratios(x)
+        s_now, turns_now = self._ratios(x), self._skin_turns(x)
         t = 1.0
         for _ls in range(LINE_SEARCH):
             trial_x = x + t * step
             # fraction to the boundary (as interior-point methods do): no corner loses
-            # more than 3/4 of its Jacobian in one step, so none jumps past the guard
-            s_new = self._ratios(trial_x)
-            if (s_new < FRACTION * s_now).any():
+            # more than 3/4 of its Jacobian in one step, so none jumps past the guard;
+            # nor does a skin triangle within its guard
+            s_new, turns = self._ratios(trial_x), self._skin_turns(trial_x)
+            if (s_new < FRACTION * s_now).any() or (
+                    (turns < FRACTION * turns_now) & (turns < SKIN_GUARD)).any():
                 t *= 0.5
                 continue
             # the full step is taken most often: its gradient too, for the next step
-            there = self.energy(trial_x, a, load, True, inertia) if t == 1.0 else None
+            there = None
+            if t == 1.0:
+                kept = {}
+                there = (*self.energy(trial_x, a, load, True, inertia, parts=kept), kept)
             trial = there[0] if there is not None else self.energy(trial_x, a, load, False,
                                                                    inertia)
             if trial <= energy + 1e-4 * t * slope:
