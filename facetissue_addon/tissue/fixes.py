@@ -457,6 +457,38 @@ def on_wall_at_length(outer: np.ndarray, near: np.ndarray, length: np.ndarray, w
     return wall.project(x)
 
 
+def untangle_shortened(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
+                       bad: np.ndarray, length: np.ndarray, topo: Topology
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Prisms no length rights (a sliver's needle, two of its vertices microns apart
+    under pillars of other directions): ``untangle`` at the pillars' shortened lengths
+    over their vertices and a ring around them (two, three if that is not enough, the
+    barrier weighing more each time); then each of those pillars grows back toward its
+    own ``length``, as far as every prism stays proper. (inner points, the vertices
+    moved)."""
+    q = inner
+    region = np.zeros(len(outer), bool)
+    region[triangles[bad].ravel()] = True
+    for _rings in range(3):
+        region[topo.cols[region[topo.rows]]] = True
+        now = _pillar_lengths(outer, q)
+        for weight in (1.0, 16.0, 256.0):
+            trial = untangle(outer, q, triangles, now, region, weight=weight)
+            if not _improper(outer, trial, triangles).any():
+                break
+        if not _improper(outer, trial, triangles).any():
+            q = trial
+            break
+    else:
+        return inner, np.zeros(len(outer), bool)
+    moved = region & (np.linalg.norm(q - inner, axis=1) > 0)
+    unit = (outer[moved] - q[moved]) / np.maximum(
+        _pillar_lengths(outer[moved], q[moved]), 1e-300)[:, None]
+    goal = q.copy()
+    goal[moved] = outer[moved] - length[moved][:, None] * unit
+    return move_toward(outer, q, goal, triangles, moved), moved
+
+
 def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
                 wall: Wall | None = None, on_wall: np.ndarray | None = None,
                 keep: str = "THICKNESS", shortest: float = 0.0, change: float = 0.1) -> Fix:
@@ -472,9 +504,12 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
        'BONE': the inner surface lies on the exo-surface, the thickness follows).
     4. The last resort, only if prisms are still inverted: shorten their pillars, 10%
        at a time, down to ``shortest`` of their length, one behind a face triangle of
-       its vertex turned in front of them all; reported, with by how much. Where the face folds
-       over itself (no direction is in front of a vertex's triangles) nothing can; those
-       prisms are reported as such.
+       its vertex turned in front of them all; reported, with by how much. Down to 0
+       (the default) and still improper (a sliver's needle under pillars of other
+       directions): untangled at those lengths, then grown back as far as the prisms
+       stay proper (``untangle_shortened``). Where the face folds over itself (no
+       direction is in front of a vertex's triangles) nothing can; those prisms are
+       reported as such.
 
     ``wall`` is the exo-surface; ``on_wall`` the inner points that lie on it (all when
     None). Only the inner points of inverted prisms and of rings around them move.
@@ -555,6 +590,11 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         behind = shrink & (fan_fronts(outer, tris, pillar, -np.inf, only=shrink)[0] <= MARGIN)
         pillar[behind] = frontal[behind]
         q[shrink] = outer[shrink] - pillar[shrink] * target[:, None]
+        bad = _improper(outer, q, triangles) & fixable
+    if bad.any() and shortest == 0.0:
+        # shortened all the way and still improper (no length rights it): untangled at
+        # the lengths it has now; a ``shortest`` above 0 leaves what is left for the hand
+        q, _moved = untangle_shortened(outer, q, triangles, bad, length, topo)
         bad = _improper(outer, q, triangles) & fixable
     after_length = _pillar_lengths(outer, q)
     turned = np.linalg.norm(q - inner, axis=1) > 1e-9
