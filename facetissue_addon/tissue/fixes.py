@@ -5,6 +5,7 @@ resort.
 """
 
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 
@@ -79,10 +80,12 @@ class Wall:
         find, near = self._find, self.near
         listed = np.asarray(points, np.float64).tolist()
         if near is None:
-            return np.array([find(p)[0] for p in listed], np.float64).reshape(-1, 3)
-        found = [find(p, near)[0] for p in listed]
-        return np.array([f if f is not None else find(p)[0] for f, p in zip(found, listed)],
-                        np.float64).reshape(-1, 3)
+            found = [find(p)[0] for p in listed]
+        else:
+            found = [find(p, near)[0] for p in listed]
+            found = [f if f is not None else find(p)[0] for f, p in zip(found, listed)]
+        # one stream of floats: numpy takes a list of Vectors apart six times slower
+        return np.fromiter(chain.from_iterable(found), np.float64, 3 * len(found)).reshape(-1, 3)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray):
         """Front-facing hits along each ray: (points, found)."""
@@ -287,16 +290,20 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
         edge = region[rows]
         r_rows, r_cols = rows[edge], cols[edge]
         count = np.maximum(np.bincount(r_rows, minlength=n), 1)[:, None]
+        in_region = region[corner_vertex]
+        c_vertex, c_face = corner_vertex[in_region], corner_face[in_region]
+        c_aim = corner_aim[in_region]
         for _ in range(iterations):
             mean = np.stack([np.bincount(r_rows, d[r_cols, k], n) for k in range(3)], 1) / count
             d[region] = 0.5 * d[region] + 0.5 * mean[region]
             for _push in range(3):  # in front of every face triangle around the vertex
-                dots = np.einsum("ij,ij->i", d[corner_vertex], fn[corner_face])
-                low = dots < corner_aim
+                # (the region's corners: a push moves only the region's directions)
+                dots = np.einsum("ij,ij->i", d[c_vertex], fn[c_face])
+                low = dots < c_aim
                 if not low.any():
                     break
-                push = np.stack([np.bincount(corner_vertex[low],
-                                             fn[corner_face[low], k] * (corner_aim - dots)[low],
+                push = np.stack([np.bincount(c_vertex[low],
+                                             fn[c_face[low], k] * (c_aim - dots)[low],
                                              n) for k in range(3)], 1)
                 d[region] += push[region]
             d[region] /= np.maximum(np.linalg.norm(d[region], axis=1, keepdims=True), 1e-300)
