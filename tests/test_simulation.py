@@ -948,8 +948,9 @@ def test_a_steady_states_newton_path_as_measured():
     (made once, no other), full steps, conjugate gradients converging each time; the last
     step under 0.1 um with the residual under the tolerance (converged, not stalled; asked
     for 1e-15 of the pull, stalled); a bake's
-    first step the same with its own factorisation (measured: 4 steps, 7 CG iterations; 3
-    and 4)."""
+    first step the same with its own factorisation (measured: 4 steps, 5 CG iterations; 3
+    and 4). The last step's conjugate gradients stop at a residual of half the tolerance
+    (1 iteration; Eisenstat-Walker's forcing alone took 3)."""
     simulation = core.simulation
     ms = build(slab(7, bump=0.0005))
     sim = simulation.Simulation(ms, [a_muscle(ms, force=0.5)], plane_nearest(-0.0005))
@@ -957,8 +958,8 @@ def test_a_steady_states_newton_path_as_measured():
     print("steady:", solve.iterations, solve.linear_iterations, solve.factorisations,
           [(f"{r:.2e}", t, k, c, s, reach) for r, t, k, c, s, reach in solve.history])
     assert solve.converged and not solve.stalled  # under the tolerance after that step
-    assert (solve.iterations, solve.linear_iterations, solve.factorisations) == (4, 7, 1)
-    assert [h[1:] for h in solve.history] == [(1.0, k, 0, "converged", 0.01) for k in (1, 1, 2, 3)]
+    assert (solve.iterations, solve.linear_iterations, solve.factorisations) == (4, 5, 1)
+    assert [h[1:] for h in solve.history] == [(1.0, k, 0, "converged", 0.01) for k in (1, 1, 2, 1)]
     np.testing.assert_allclose([h[0] for h in solve.history], [0.160, 4.88e-3, 6.65e-4, 8.72e-7],
                                rtol=0.01)
     assert solve.tolerance == pytest.approx(0.5e-6, rel=1e-15)

@@ -835,7 +835,10 @@ class Simulation:
                 done = True
                 break
             matvec = self._operator(x, a, contact, inertia_diag, parts)
-            tol = min(0.1, np.sqrt(solve.residual / scale))
+            # Eisenstat-Walker's forcing, but no tighter than the tolerance needs: a
+            # linear residual of half of it (its 2-norm bounds the largest force) is enough
+            tol = min(0.1, max(np.sqrt(solve.residual / scale),
+                               0.5 * tolerance * scale / max(float(np.linalg.norm(gf)), 1e-300)))
             p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach)
             solve.linear_iterations += k
             t, step, there = 0.0, None, None
