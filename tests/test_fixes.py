@@ -694,7 +694,7 @@ def _corner_sines(outer, inner, triangles):
 
 
 def test_a_slivers_needle_no_length_rights_is_untangled_at_its_shortened_lengths():
-    """Measured in Blender 4.3 (stop 28): on the Siemens skin's decimated front, two
+    """Measured in Blender 4.3 (stop 28): on the synthetic phantom skin's decimated front, two
     needles (a 4 um edge on the mid-line, under pillars of 58, 43 and 13 mm) stayed
     inverted after LOCAL had shortened their pillars to 0.1%: tilted pillars microns apart
     cross whatever their length. ``tests/data/sliver_needle.npz``: those prisms and four
