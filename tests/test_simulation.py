@@ -632,7 +632,9 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
           f"out, {len(sim.loose)} vertices carried along")
     sim_mod, mus = core.simulation, core.muscles
     lm = core.mediapipe.muscle_landmarks()
-    results = {}
+    results, gaps = {}, {}
+    upper = np.array(core.mediapipe.UPPER_LIP_INNER[1:-1])
+    lower = np.array(core.mediapipe.LOWER_LIP_INNER[1:-1])
     for name in mus.PRESETS:  # every preset at full activation
         solve = sim_mod.steady_state(sim, mus.preset(name), max_iterations=200)
         assert solve.converged, name
@@ -641,10 +643,15 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
         # before the skin's guard)
         flips = core.segments.flipped_triangles(ms.positions[:ms.n], solve.skin, ms.triangles)
         assert not flips.any(), name
+        # no lip through lip: each inner point of the upper lip stays above the lower's
+        gap = float(((solve.skin[upper] - solve.skin[lower]) @ [0.0, 0.0, 1.0]).min()) / MM
+        gaps[name] = gap
+        assert gap > 0.5, name  # measured: 0.69 mm at the least (mouthFrownRight)
         assert np.array_equal(solve.positions[ms.fixed], ms.positions[ms.fixed])
         results[name] = (solve.skin - ms.positions[:ms.n]) / MM
         print(f"{name}: {solve.iterations} Newton steps, largest skin move "
               f"{np.linalg.norm(results[name], axis=1).max():.1f} mm")
+    print("the lips' smallest gap (mm):", {k: round(v, 2) for k, v in gaps.items()})
     centre = case.outer.mean(axis=0)
     for side, sign in (("L", 1.0), ("R", -1.0)):
         corner = lm[f"mouth_corner.{side}"]
