@@ -1113,3 +1113,30 @@ def test_truncated_distance_moves_the_points_first():
     m[:3, 3] = (0.01, -0.02, 0.002)
     assert reg.truncated_distance(pts, m, plane, 0.01) == pytest.approx(0.003, abs=1e-15)
     assert reg.truncated_distance(pts, m, plane, 0.0025) == pytest.approx(0.0025, abs=1e-15)
+
+
+def test_nearest_within_a_bound_finds_the_same_points():
+    """``within``: searched first within that distance, the rest unbounded; the same closest
+    points and normals to the last bit as the unbounded search, near and far. The truth for
+    a unit sphere's mesh, by hand: a point's closest point lies on the facet below it."""
+    from mathutils.bvhtree import BVHTree
+
+    u, v = np.meshgrid(np.linspace(0, np.pi, 30), np.linspace(0, 2 * np.pi, 60), indexing="ij")
+    pts = np.stack([np.sin(u) * np.cos(v), np.sin(u) * np.sin(v), np.cos(u)], -1).reshape(-1, 3)
+    rows = np.arange(30 * 60).reshape(30, 60)
+    a, b, c, d = rows[:-1, :-1], rows[1:, :-1], rows[1:, 1:], rows[:-1, 1:]
+    tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                           np.stack([a, c, d], -1).reshape(-1, 3)])
+    nearest = core.registration.tree_nearest(BVHTree.FromPolygons(pts.tolist(), tris.tolist()))
+    rng = np.random.default_rng(5)
+    dirs = rng.normal(size=(400, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    radius = np.concatenate([rng.uniform(1.0, 1.01, 300), rng.uniform(1.5, 3.0, 100)])
+    query = dirs * radius[:, None]  # 300 within 0.02 of the sphere, 100 farther than 0.4
+    q0, n0 = nearest(query)
+    q1, n1 = nearest(query, within=0.05)
+    np.testing.assert_array_equal(q1, q0)
+    np.testing.assert_array_equal(n1, n0)
+    assert np.abs(np.linalg.norm(q0, axis=1) - 1.0).max() < 0.01  # on the mesh
+    assert (np.einsum("ij,ij->i", n0, dirs) > 0.95).all()  # facing the point
+    assert nearest(np.zeros((0, 3)), within=0.1)[0].shape == (0, 3)

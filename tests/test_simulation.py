@@ -525,9 +525,9 @@ def test_a_simulation_like_another_shares_its_rest_and_solves_the_same():
     calls = []
     plane = plane_nearest(-0.0005)
 
-    def nearest(points):
+    def nearest(points, within=None):
         calls.append(len(points))
-        return plane(points)
+        return plane(points, within)
 
     fresh = sim_mod.Simulation(ms, [a_muscle(ms, force=2.0)], nearest)
     assert len(calls) == 6  # the skull's five probes of every free node, the muscle's one
@@ -812,7 +812,7 @@ def test_the_force_scale_by_hand():
 def _sphere(radius, inward=False):
     """The exo-surface as a sphere about the origin: its nearest points and normals (out,
     or in as a mesh wound the other way gives them)."""
-    def nearest(points):
+    def nearest(points, within=None):  # within: a bound the sphere needs not
         n = points / np.linalg.norm(points, axis=1, keepdims=True)
         return radius * n, -n if inward else n
     return nearest
@@ -853,7 +853,7 @@ def test_a_skull_facing_along_x_or_y_has_a_flat_quadric():
     for axis in (0, 1):
         normal = np.eye(3)[axis]
 
-        def wall(points, axis=axis, normal=normal):
+        def wall(points, within=None, axis=axis, normal=normal):
             q = points.copy()
             q[:, axis] = -0.1
             return q, np.tile(normal, (len(points), 1))

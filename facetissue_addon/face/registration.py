@@ -249,13 +249,22 @@ def bvh_nearest(vertices: np.ndarray, faces: np.ndarray) -> Nearest:
 
 
 def tree_nearest(tree) -> Nearest:
-    """Nearest surface points and their face normals on a built BVHTree."""
+    """Nearest surface points and their face normals on a built BVHTree. ``within``: a
+    distance the points are known to be within of the surface, searched first (the tree
+    then prunes most of its nodes); a point farther searches it all. The same points
+    either way."""
 
-    def nearest(points: np.ndarray):
+    def nearest(points: np.ndarray, within: float | None = None):
         points = np.asarray(points, np.float64)
         # BVHTree answers one point at a time: plain tuples in and out keep the loop to
         # the queries (numpy rows made into Vectors, one by one, cost as much again)
-        found = [tree.find_nearest(p)[:2] for p in points.tolist()]
+        find = tree.find_nearest
+        if within is None:
+            found = [find(p)[:2] for p in points.tolist()]
+        else:
+            found = [find(p, within)[:2] for p in points.tolist()]
+            found = [f if f[0] is not None else find(p)[:2]
+                     for f, p in zip(found, points.tolist())]
         # read as one stream of floats: numpy takes a list of Vector pairs apart six
         # times slower
         out = np.fromiter(chain.from_iterable(chain.from_iterable(found)), np.float64,

@@ -192,10 +192,12 @@ class Simulation:
     def __init__(self, ms: MassSpring | None, muscles: Sequence[Muscle] = (),
                  nearest: Callable | None = None, skull_factor: float = SKULL_FACTOR,
                  like: "Simulation | None" = None):
-        """``like``: another simulation of the same model and skull (other muscles), whose
-        pieces of exo-surface and rest factorisations this one shares: they depend on
-        neither the muscles nor their activations, so a muscle edited costs no new
-        factorisation."""
+        """``nearest(points, within=None)``: the exo-surface's closest points and normals
+        (``registration.tree_nearest``), ``within`` a bound on their distance it may
+        search first. ``like``: another simulation of the same model and skull (other
+        muscles), whose pieces of exo-surface and rest factorisations this one shares:
+        they depend on neither the muscles nor their activations, so a muscle edited
+        costs no new factorisation."""
         if ms is None or ms.triangles is None or len(ms.triangles) == 0:
             raise FaceTissueError("no tissue: build the tissue (and its mass-spring model) "
                                   "first")
@@ -379,8 +381,9 @@ class Simulation:
         shape = np.zeros((len(q), 3, 3))
         lifted = q + nrm * SKULL_PROBE  # probe from just outside: the same sheet
         for t in (t1, t2):
-            _qp, n_plus = nearest(lifted + t * SKULL_PROBE)
-            _qm, n_minus = nearest(lifted - t * SKULL_PROBE)
+            # a probe is sqrt(2) SKULL_PROBE from q at most: searched within twice that
+            _qp, n_plus = nearest(lifted + t * SKULL_PROBE, within=2 * SKULL_PROBE)
+            _qm, n_minus = nearest(lifted - t * SKULL_PROBE, within=2 * SKULL_PROBE)
             dn = (np.asarray(n_plus) - np.asarray(n_minus)) * side / (2 * SKULL_PROBE)
             for u in (t1, t2):
                 shape += np.einsum("k,ki,kj->kij", np.einsum("ij,ij->i", u, dn), u, t)
