@@ -189,6 +189,20 @@ def test_the_gradient_and_hessian_are_the_energys_derivatives():
     np.testing.assert_allclose(assembled, exact, atol=1e-6 * np.abs(exact).max())
 
 
+def central_differences(sim, x, a, g, contact, size):
+    """The gradient ``g`` against central differences of the energy, and the exact
+    Hessian's product against those of the gradient, along two random moves of the free
+    nodes of ``size`` (m)."""
+    for seed in (1, 2):
+        dx = np.random.default_rng(seed).normal(size=x.shape) * size * ~sim.ms.fixed[:, None]
+        numeric = (sim.energy(x + dx, a) - sim.energy(x - dx, a)) / 2
+        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
+        want = ((sim.energy(x + dx, a, gradient=True)[1]
+                 - sim.energy(x - dx, a, gradient=True)[1]) / 2)[sim.free].ravel()
+        hv = sim._operator(x, a, contact, None)(dx[sim.free].ravel())
+        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+
+
 def test_the_skin_guard_by_hand_and_its_derivatives():
     """Issue 20: no skin triangle turns over. The skin's guard is the folding guard's
     barrier on each skin triangle's area along its rest normal over its rest area: on a
@@ -222,14 +236,7 @@ def test_the_skin_guard_by_hand_and_its_derivatives():
     assert sim._skin_guard(over) is None and sim.energy(over, np.zeros(0)) == np.inf
     a = np.zeros(0)
     e, g, contact = sim.energy(x, a, gradient=True)
-    for seed in (1, 2):
-        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-9 * ~ms.fixed[:, None]
-        numeric = (sim.energy(x + dx, a) - sim.energy(x - dx, a)) / 2
-        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
-        want = ((sim.energy(x + dx, a, gradient=True)[1]
-                 - sim.energy(x - dx, a, gradient=True)[1]) / 2)[sim.free].ravel()
-        hv = sim._operator(x, a, contact, None)(dx[sim.free].ravel())
-        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    central_differences(sim, x, a, g, contact, 1e-9)
     # the positive part: what the guard adds to the factorised Hessian, against d2E/ds2
     # by hand times grad s . v by differences of the area seen from above
     v = np.random.default_rng(3).normal(size=x.shape) * ~ms.fixed[:, None]
@@ -883,14 +890,7 @@ def test_the_curved_skulls_contact_and_the_tie_in_the_derivatives():
     assert sim.energy(x, a) - plain == pytest.approx(tie, rel=1e-9)
     e, g, contact = sim.energy(x, a, gradient=True)
     assert contact is not None and len(contact[0]) > 50
-    for seed in (1, 2):
-        dx = np.random.default_rng(seed).normal(size=x.shape) * 1e-8 * ~ms.fixed[:, None]
-        numeric = (sim.energy(x + dx, a) - sim.energy(x - dx, a)) / 2
-        np.testing.assert_allclose(numeric, np.sum(g * dx), rtol=1e-6)
-        want = ((sim.energy(x + dx, a, gradient=True)[1]
-                 - sim.energy(x - dx, a, gradient=True)[1]) / 2)[sim.free].ravel()
-        hv = sim._operator(x, a, contact, None)(dx[sim.free].ravel())
-        np.testing.assert_allclose(hv, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    central_differences(sim, x, a, g, contact, 1e-8)
     # at rest on a plane, pressed 1 mm, with the lips' contact and the tie
     flat = build(slab(5))
     sim = core.simulation.Simulation(flat, [], plane_nearest(-0.0005))
