@@ -1,6 +1,27 @@
 """Small geometry shared by the steps: points in triangles."""
 
+from itertools import chain
+
 import numpy as np
+
+
+def bvh_closest(tree, points: np.ndarray, within: float | None = None) -> np.ndarray:
+    """(K, 2, 3): each point's closest point on a BVHTree's surface and that face's normal.
+    ``within``: a distance most points are known to be within, searched first (the tree
+    then prunes most of its nodes); a point farther searches it all. The same points
+    either way."""
+    find = tree.find_nearest
+    # BVHTree answers one point at a time: plain tuples in and out keep the loop to the
+    # queries (numpy rows made into Vectors, one by one, cost as much again)
+    listed = np.asarray(points, np.float64).tolist()
+    if within is None:
+        found = [find(p)[:2] for p in listed]
+    else:
+        found = [find(p, within)[:2] for p in listed]
+        found = [f if f[0] is not None else find(p)[:2] for f, p in zip(found, listed)]
+    # one stream of floats: numpy takes a list of Vector pairs apart six times slower
+    return np.fromiter(chain.from_iterable(chain.from_iterable(found)), np.float64,
+                       6 * len(found)).reshape(-1, 2, 3)
 
 
 def barycentric(points: np.ndarray, corners: np.ndarray) -> np.ndarray:

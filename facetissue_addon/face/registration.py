@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from itertools import chain
 
 import numpy as np
 
 from ..errors import FaceTissueError
+from ..geometry import bvh_closest
 
 MODES = ("RIGID", "SIMILARITY", "AFFINE")
 
@@ -255,20 +255,7 @@ def tree_nearest(tree) -> Nearest:
     either way."""
 
     def nearest(points: np.ndarray, within: float | None = None):
-        points = np.asarray(points, np.float64)
-        # BVHTree answers one point at a time: plain tuples in and out keep the loop to
-        # the queries (numpy rows made into Vectors, one by one, cost as much again)
-        find = tree.find_nearest
-        if within is None:
-            found = [find(p)[:2] for p in points.tolist()]
-        else:
-            found = [find(p, within)[:2] for p in points.tolist()]
-            found = [f if f[0] is not None else find(p)[:2]
-                     for f, p in zip(found, points.tolist())]
-        # read as one stream of floats: numpy takes a list of Vector pairs apart six
-        # times slower
-        out = np.fromiter(chain.from_iterable(chain.from_iterable(found)), np.float64,
-                          6 * len(found)).reshape(-1, 2, 3)  # locations, normals
+        out = bvh_closest(tree, points, within)  # (K, 2, 3): locations, normals
         return out[:, 0], out[:, 1]
 
     return nearest

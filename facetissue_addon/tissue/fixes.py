@@ -5,12 +5,11 @@ resort.
 """
 
 from dataclasses import dataclass
-from itertools import chain
 
 import numpy as np
 
 from ..errors import FaceTissueError
-from ..geometry import cross
+from ..geometry import bvh_closest, cross
 from ..threads import one_blas_thread
 from .prisms import Topology, fan_fronts, inverted_prisms, topology
 
@@ -68,7 +67,7 @@ class Wall:
 
     def __init__(self, bvh, near: float | None = None):
         self._bvh, self.near = bvh, near
-        self._find, self._cast = bvh.find_nearest, bvh.ray_cast
+        self._cast = bvh.ray_cast
 
     def within(self, near: float) -> "Wall":
         """The same wall, its closest points searched within ``near`` first: the tree
@@ -77,15 +76,7 @@ class Wall:
         return Wall(self._bvh, near)
 
     def project(self, points: np.ndarray) -> np.ndarray:
-        find, near = self._find, self.near
-        listed = np.asarray(points, np.float64).tolist()
-        if near is None:
-            found = [find(p)[0] for p in listed]
-        else:
-            found = [find(p, near)[0] for p in listed]
-            found = [f if f is not None else find(p)[0] for f, p in zip(found, listed)]
-        # one stream of floats: numpy takes a list of Vectors apart six times slower
-        return np.fromiter(chain.from_iterable(found), np.float64, 3 * len(found)).reshape(-1, 3)
+        return bvh_closest(self._bvh, points, self.near)[:, 0]
 
     def cast(self, origins: np.ndarray, directions: np.ndarray):
         """Front-facing hits along each ray: (points, found)."""
