@@ -187,13 +187,9 @@ def pose(sim: Simulation, vertex_labels: np.ndarray, transforms) -> None:
             normal[upper == k] = normal[upper == k] @ t.rotation.T
         sim.lip_normal = normal
     # the skin's guard: each skin triangle's rest normal turns with its bone, as the flip
-    # test has it (the segment of most of its vertices)
-    lab = np.asarray(vertex_labels)[sim.skin_tris]
-    major = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
-    normal = sim.skin_rest_normal.copy()
-    for k, t in enumerate(transforms):
-        normal[major == k] = normal[major == k] @ t.rotation.T
-    sim.skin_normal = normal
+    # test has it
+    sim.skin_normal = turned_with_bone(sim.skin_rest_normal, sim.skin_tris, vertex_labels,
+                                       transforms)
     _pose_muscles(sim, vertex_labels, transforms)
     # a bone triangle across a cut (its bone nodes on different pieces) is torn, no bone:
     # the guard keeps the tissue above it no more (its lower triangle's corners)
@@ -261,6 +257,19 @@ def increments_for(transforms) -> int:
     return min(worst, MAX_INCREMENTS)
 
 
+def turned_with_bone(normals: np.ndarray, triangles: np.ndarray, vertex_labels,
+                     transforms) -> np.ndarray:
+    """(F, 3) each triangle's ``normals`` turned by its bone: the segment of most of its
+    vertices (unturned for none)."""
+    lab = np.asarray(vertex_labels)[triangles]
+    major = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
+    out = np.array(normals, np.float64, copy=True)
+    for k, t in enumerate(transforms):
+        sel = major == k
+        out[sel] = out[sel] @ t.rotation.T
+    return out
+
+
 def flipped_triangles(rest: np.ndarray, now: np.ndarray, triangles: np.ndarray,
                       vertex_labels=None, transforms=()) -> np.ndarray:
     """(F,) bool: skin triangles whose normal has turned 90 degrees or more from its rest
@@ -271,11 +280,7 @@ def flipped_triangles(rest: np.ndarray, now: np.ndarray, triangles: np.ndarray,
         return np.cross(b - a, c - a)
     before = normals(rest)
     if vertex_labels is not None and len(transforms):
-        lab = np.asarray(vertex_labels)[triangles]
-        major = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
-        for k, t in enumerate(transforms):
-            sel = major == k
-            before[sel] = before[sel] @ t.rotation.T
+        before = turned_with_bone(before, triangles, vertex_labels, transforms)
     proper = np.linalg.norm(before, axis=1) > 0  # a degenerate triangle has no side
     return proper & (np.einsum("ij,ij->i", before, normals(now)) <= 0)
 
