@@ -464,27 +464,21 @@ def untangle_shortened(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarr
     barrier weighing more each time); then each of those pillars grows back toward its
     own ``length``, as far as every prism stays proper. (inner points, the vertices
     moved)."""
-    q = inner
     region = np.zeros(len(outer), bool)
     region[triangles[bad].ravel()] = True
+    now = _pillar_lengths(outer, inner)
     for _rings in range(3):
         region[topo.cols[region[topo.rows]]] = True
-        now = _pillar_lengths(outer, q)
         for weight in (1.0, 16.0, 256.0):
-            trial = untangle(outer, q, triangles, now, region, weight=weight)
-            if not _improper(outer, trial, triangles).any():
-                break
-        if not _improper(outer, trial, triangles).any():
-            q = trial
-            break
-    else:
-        return inner, np.zeros(len(outer), bool)
-    moved = region & (np.linalg.norm(q - inner, axis=1) > 0)
-    unit = (outer[moved] - q[moved]) / np.maximum(
-        _pillar_lengths(outer[moved], q[moved]), 1e-300)[:, None]
-    goal = q.copy()
-    goal[moved] = outer[moved] - length[moved][:, None] * unit
-    return move_toward(outer, q, goal, triangles, moved), moved
+            q = untangle(outer, inner, triangles, now, region, weight=weight)
+            if not _improper(outer, q, triangles).any():
+                moved = region & (np.linalg.norm(q - inner, axis=1) > 0)
+                unit = (outer[moved] - q[moved]) / np.maximum(
+                    _pillar_lengths(outer[moved], q[moved]), 1e-300)[:, None]
+                goal = q.copy()
+                goal[moved] = outer[moved] - length[moved][:, None] * unit
+                return move_toward(outer, q, goal, triangles, moved), moved
+    return inner, np.zeros(len(outer), bool)
 
 
 def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
