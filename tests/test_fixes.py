@@ -679,18 +679,17 @@ def test_untangle_runs_on_one_blas_thread_and_gives_the_threads_back():
 
 
 def _corner_sines(outer, inner, triangles):
-    """Each prism's six corner sines by hand (np.cross): the pillar's angle to the
-    outer, then the inner, triangle's plane; and the mid layer's inner three."""
+    """(F, 9) each prism's corner sines by hand (np.cross): the pillar's angle to the
+    outer triangle's plane, to the inner's, and to the mid layer's (half way down)."""
     out = []
-    for top, bottom in ((outer, inner), (outer, 0.5 * (outer + inner))):
-        for tri_of in (top, bottom):
-            a, b, c = (tri_of[triangles[:, k]] for k in range(3))
-            n = np.cross(b - a, c - a)
-            for k in range(3):
-                p = top[triangles[:, k]] - bottom[triangles[:, k]]
-                out.append(np.einsum("ij,ij->i", n, p)
-                           / (np.linalg.norm(n, axis=1) * np.linalg.norm(p, axis=1)))
-    return np.stack(out[:9], axis=1)
+    for plane in (outer, inner, 0.5 * (outer + inner)):
+        a, b, c = (plane[triangles[:, k]] for k in range(3))
+        n = np.cross(b - a, c - a)
+        for k in range(3):
+            p = outer[triangles[:, k]] - inner[triangles[:, k]]
+            out.append(np.einsum("ij,ij->i", n, p)
+                       / (np.linalg.norm(n, axis=1) * np.linalg.norm(p, axis=1)))
+    return np.stack(out, axis=1)
 
 
 def test_a_slivers_needle_no_length_rights_is_untangled_at_its_shortened_lengths():
@@ -709,8 +708,8 @@ def test_a_slivers_needle_no_length_rights_is_untangled_at_its_shortened_lengths
     assert bad.sum() == 2 and (sines < 0).any(axis=1).sum() == 2
     needle = np.unique(tris[bad])
     p = outer[tris[bad]]
-    assert np.linalg.norm(p[:, :, None] - p[:, None], axis=3)[p.shape[0] * [True]].min() \
-        < 1e-5  # two of their vertices under 10 um apart
+    apart = np.linalg.norm(p[:, :, None] - p[:, None], axis=3)[:, ~np.eye(3, dtype=bool)]
+    assert apart.min(axis=1).max() < 1e-5  # each has two vertices under 10 um apart
     now = np.linalg.norm(outer - inner, axis=1)
     assert (now[needle] < 0.002 * length[needle]).all()  # shortened to 0.1-0.2%
     fixed, moved = fx.untangle_shortened(outer, inner, tris, bad, length,
