@@ -639,7 +639,7 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
           f"out, {len(sim.loose)} vertices carried along")
     sim_mod, mus = core.simulation, core.muscles
     lm = core.mediapipe.muscle_landmarks()
-    results, gaps = {}, {}
+    results, gaps, turns = {}, {}, {}
     upper = np.array(core.mediapipe.UPPER_LIP_INNER[1:-1])
     lower = np.array(core.mediapipe.LOWER_LIP_INNER[1:-1])
     for name in mus.PRESETS:  # every preset at full activation
@@ -650,6 +650,7 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
         # before the skin's guard)
         flips = core.segments.flipped_triangles(ms.positions[:ms.n], solve.skin, ms.triangles)
         assert not flips.any(), name
+        turns[name] = float(sim._skin_turns(solve.positions).min())
         # no lip through lip: each inner point of the upper lip stays above the lower's
         gap = float(((solve.skin[upper] - solve.skin[lower]) @ [0.0, 0.0, 1.0]).min()) / MM
         gaps[name] = gap
@@ -659,6 +660,13 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
         print(f"{name}: {solve.iterations} Newton steps, largest skin move "
               f"{np.linalg.norm(results[name], axis=1).max():.1f} mm")
     print("the lips' smallest gap (mm):", {k: round(v, 2) for k, v in gaps.items()})
+    print("the skin's smallest turn:", {k: round(v, 3) for k, v in turns.items()})
+    # measured: the lips' gap 0.69 mm at the least (mouthFrownRight); the skin's guard
+    # holds the smiles' lip triangles at 0.088 and 0.089 of their rest area
+    assert min(gaps.values()) == pytest.approx(0.69, abs=0.05)
+    assert turns["mouthSmileLeft"] == pytest.approx(0.088, abs=0.004)
+    assert turns["mouthSmileRight"] == pytest.approx(0.089, abs=0.004)
+    assert min(v for k, v in turns.items() if "Smile" not in k) > 0.2  # the guard idle
     centre = case.outer.mean(axis=0)
     for side, sign in (("L", 1.0), ("R", -1.0)):
         corner = lm[f"mouth_corner.{side}"]
