@@ -1,6 +1,7 @@
 """Small geometry shared by the steps: points in triangles."""
 
-from itertools import chain
+from itertools import chain, repeat
+from operator import itemgetter
 
 import numpy as np
 
@@ -11,17 +12,19 @@ def bvh_closest(tree, points: np.ndarray, within: float | None = None) -> np.nda
     then prunes most of its nodes); a point farther searches it all. The same points
     either way."""
     find = tree.find_nearest
-    # BVHTree answers one point at a time: plain tuples in and out keep the loop to the
-    # queries (numpy rows made into Vectors, one by one, cost as much again)
+    # BVHTree answers one point at a time: plain tuples in and out, and map's loop, keep
+    # the Python around the queries small (numpy rows made into Vectors, one by one,
+    # cost as much again)
     listed = np.asarray(points, np.float64).tolist()
     if within is None:
-        found = [find(p)[:2] for p in listed]
+        found = list(map(find, listed))
     else:
-        found = [find(p, within)[:2] for p in listed]
-        found = [f if f[0] is not None else find(p)[:2] for f, p in zip(found, listed)]
+        found = list(map(find, listed, repeat(within)))
+        for k in [k for k, f in enumerate(found) if f[0] is None]:
+            found[k] = find(listed[k])
     # one stream of floats: numpy takes a list of Vector pairs apart six times slower
-    return np.fromiter(chain.from_iterable(chain.from_iterable(found)), np.float64,
-                       6 * len(found)).reshape(-1, 2, 3)
+    return np.fromiter(chain.from_iterable(chain.from_iterable(map(itemgetter(0, 1), found))),
+                       np.float64, 6 * len(found)).reshape(-1, 2, 3)
 
 
 def barycentric(points: np.ndarray, corners: np.ndarray) -> np.ndarray:

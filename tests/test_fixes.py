@@ -724,7 +724,9 @@ def test_a_slivers_needle_no_length_rights_is_untangled_at_its_shortened_lengths
     print(f"the largest shrink of a pillar the shortening left: {shrink.max():.3f}")
     assert (grown <= np.maximum(now, length) * (1 + 1e-3)).all()
     assert shrink.max() < 0.45  # measured 0.41: untangling's length term is soft
-    # the needles' pillars no shorter than the shortening left them; two grew back some
-    # way (measured: 0.012 -> 0.87 mm and 0.013 -> 0.047 mm), as far as all stay proper
+    # the needles' pillars no shorter than the shortening left them; three grew back
+    # some way, as far as all stay proper (measured: 0.012 -> 0.87 mm, 0.040 -> 0.71 mm,
+    # 0.013 -> 0.046 mm; the fourth 0.055 -> 0.087 mm)
     assert (grown[needle] >= now[needle] * (1 - 1e-3)).all()
-    assert (grown[needle] > 2 * now[needle]).sum() == 2
+    assert (grown[needle] > 2 * now[needle]).sum() == 3
+    assert np.sort(grown[needle])[-2:] == pytest.approx([0.71e-3, 0.87e-3], abs=0.02e-3)

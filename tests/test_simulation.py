@@ -753,16 +753,23 @@ class _Quadratic:
     def _skin_turns(self, x):
         return x[:, 2].copy() if self.skin else np.ones(0)
 
-    def energy(self, x, a, load, gradient, inertia, parts=None):
+    bump = 0.0  # a narrow bump at x = 0 of this height
+
+    def energy(self, x, a, load, gradient, inertia, parts=None, seen=None):
         self.asked.append(gradient)
-        e = 0.5 * float(x[0, 0] ** 2)
+        e = 0.5 * float(x[0, 0] ** 2) + self.bump * float(np.exp(-(x[0, 0] / 0.05) ** 2))
         return (e, "gradient", "contact") if gradient else e
+
+    _interpolated = core.simulation.Simulation._interpolated
+    _short_of_boundary = core.simulation.Simulation._short_of_boundary
 
 
 def test_the_line_search_by_hand():
     """Armijo's sufficient decrease (1e-4 of the slope), the fraction to the boundary (no
     ratio below 1/4 of its own: exactly 1/4 is allowed), the trust region on the longest
-    move, no step along a direction of zero slope, 20 halvings at most."""
+    move, no step along a direction of zero slope, 20 halvings at most; a full step that
+    overshoots the minimum along it (the quadratic through E(0), E'(0) and E(1) has it
+    below t = 3/4) goes to that minimum instead, if the energy is lower there."""
     search = core.simulation.Simulation._line_search
     fake = _Quadratic()
     x = np.array([[1.0, 1.0, 0.0]])
@@ -773,11 +780,22 @@ def test_the_line_search_by_hand():
         return search(fake, start, np.asarray(p, float), gf, 0.5 * start[0, 0] ** 2, None, None,
                       None, reach)
 
-    # a full step to 3e-4 short of the mirror point: E falls 3e-4, more than 1e-4 x 2
+    # a full step to 3e-4 short of the mirror point: E falls 3e-4, more than 1e-4 x 2,
+    # but the minimum along it is at t = 1 / (2 - 3e-4): taken there, with its gradient
     t, step, there = run([-(2 - 3e-4), 0, 0])
-    assert t == 1.0 and there[1:] == ("gradient", "contact", {})  # {}: the parts kept
-    assert there[0] == pytest.approx(0.5 * (1 - 3e-4) ** 2, rel=1e-12)
+    assert t == pytest.approx(1 / (2 - 3e-4), rel=1e-12) and fake.asked == [True, True]
+    assert there[1:] == ("gradient", "contact", {})  # {}: the parts kept
+    assert there[0] == pytest.approx(0.0, abs=1e-24)
     np.testing.assert_array_equal(step, [[-(2 - 3e-4), 0, 0]])
+    # the same, with the energy higher at that minimum than at t = 1: the full step
+    fake.bump = 0.6
+    t, step, there = run([-(2 - 3e-4), 0, 0])
+    assert t == 1.0 and fake.asked == [True, True]
+    assert there[0] == pytest.approx(0.5 * (1 - 3e-4) ** 2, rel=1e-12)
+    fake.bump = 0.0
+    # the quadratic's minimum at t = 1.3 / 1.69 (a step of 1.3), past 3/4: none
+    t, step, there = run([-1.3, 0, 0])
+    assert t == 1.0 and fake.asked == [True]
     # 1e-4 short: E falls 1e-4, less than 2e-4: halved once (and no gradient asked there)
     t, step, there = run([-(2 - 1e-4), 0, 0])
     assert t == 0.5 and there is None and fake.asked == [True, False]

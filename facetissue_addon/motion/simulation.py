@@ -81,6 +81,7 @@ SKULL_PROBE = 3e-3  # m: the exo-surface's curvature is measured this far around
 REACH_START, REACH_MAX = 1e-2, 2e-2  # m: the trust region on a Newton step's largest move
 CG_LIMIT = 40  # conjugate-gradient iterations per Newton step; past half, factorise anew
 LINE_SEARCH = 20  # halvings
+OVERSHOOT = 0.75  # a full step whose quadratic fit has its minimum below this goes there
 
 
 @dataclass
@@ -439,10 +440,11 @@ class Simulation:
         where = np.flatnonzero(inside)
         return self.free[where], depth[where], grad[where], where
 
-    def _guard(self, x, derivatives: bool = True):
+    def _guard(self, x, derivatives: bool = True, s=None):
         """The folding guard: (energy, active wedges (A, 6), their corner gradients
-        (A, 6, 6, 3), dE/dJ (A, 6), d2E/dJ2 (A, 6)); None once a corner has folded."""
-        s = self._ratios(x)
+        (A, 6, 6, 3), dE/dJ (A, 6), d2E/dJ2 (A, 6)); None once a corner has folded.
+        ``s``: ``_ratios(x)``, when the caller has it."""
+        s = self._ratios(x) if s is None else s
         if (s <= 0).any():
             return None
         active = (s < GUARD).any(axis=1)
@@ -482,11 +484,12 @@ class Simulation:
         a, b, c = (x[self.skin_tris[:, k]] for k in range(3))
         return np.einsum("ij,ij->i", np.cross(b - a, c - a), self.skin_normal) / self.skin_area
 
-    def _skin_guard(self, x, derivatives: bool = True):
+    def _skin_guard(self, x, derivatives: bool = True, s=None):
         """The skin's guard, the folding guard's barrier on ``_skin_turns``: (energy,
         active triangles (A,), the turns' gradients (A, 3, 3), dE/ds, d2E/ds2); None once
-        a skin triangle has turned over."""
-        s = self._skin_turns(x)
+        a skin triangle has turned over. ``s``: ``_skin_turns(x)``, when the caller has
+        it."""
+        s = self._skin_turns(x) if s is None else s
         if (s <= 0).any():
             return None
         on = np.flatnonzero(s < SKIN_GUARD)
@@ -523,11 +526,12 @@ class Simulation:
 
     def energy(self, x: np.ndarray, a: np.ndarray, load: np.ndarray | None = None,
                gradient: bool = False, inertia=None, guarded: bool = True,
-               parts: dict | None = None):
+               parts: dict | None = None, seen=None):
         """Total potential (J) at positions ``x`` (3N, 3) and activations ``a``; with
         ``gradient``, also dE/dx (3N, 3) (zero on fixed nodes) and the skull contacts.
         ``inertia`` (h, x_n, y): the implicit-Euler terms. ``parts``: a dict to keep the
-        springs, volumes and guard in, for the Hessian at the same ``x``."""
+        springs, volumes and guard in, for the Hessian at the same ``x``, and the corners'
+        and skin triangles' ratios (``seen``: those ratios, when the caller has them)."""
         d, length, u, tension, kt, energy = self._springs(x)
         if gradient:
             vol, g = wedge_volumes(x, self.ms.wedges, gradient=True)
@@ -537,17 +541,19 @@ class Simulation:
         energy += 0.5 * float(np.sum(self.kv * dv * dv))
         e_m, g_m, _h = self.muscles.energy_gradient(x, a)
         energy += e_m
-        guard = self._guard(x, gradient) if guarded else (0.0, ())
+        if guarded and seen is None:
+            seen = self._ratios(x), self._skin_turns(x)
+        guard = self._guard(x, gradient, seen[0]) if guarded else (0.0, ())
         if guard is None:
             return (np.inf, None, None) if gradient else np.inf
         energy += guard[0]
-        skin = self._skin_guard(x, gradient) if guarded else (0.0, ())
+        skin = self._skin_guard(x, gradient, seen[1]) if guarded else (0.0, ())
         if skin is None:
             return (np.inf, None, None) if gradient else np.inf
         energy += skin[0]
         if parts is not None and gradient and guarded:
             parts.update(springs=(d, length, u, tension, kt), volumes=(vol, g), guard=guard,
-                         skin=skin)
+                         skin=skin, seen=seen)
         contact = self._skull(x)
         if contact is not None:
             nodes, depth, _nrm, _w = contact
@@ -846,7 +852,8 @@ class Simulation:
             solve.linear_iterations += k
             t, step, there = 0.0, None, None
             if status != "limit":
-                t, step, there = self._line_search(x, p, gf, energy, a, load, inertia, reach)
+                t, step, there = self._line_search(x, p, gf, energy, a, load, inertia, reach,
+                                                   parts.get("seen"))
             if t == 0.0 or k > CG_LIMIT // 2:
                 # far from the factorised Hessian (large strains, the skull, a prism near
                 # folding): factorise its positive part here, step with it, and keep it
@@ -855,7 +862,7 @@ class Simulation:
                 if t == 0.0:
                     p = lu.solve(-gf)
                     t, step, there = self._line_search(x, p, gf, energy, a, load, inertia,
-                                                       reach)
+                                                       reach, parts.get("seen"))
             solve.iterations = it + 1
             solve.history.append((solve.residual, t, k, 0 if contact is None else len(contact[0]),
                                   status, reach))
@@ -890,12 +897,12 @@ class Simulation:
         solve.factorisations = self.factorisations - made
         return solve
 
-    def _line_search(self, x, p, gf, energy, a, load, inertia, reach):
+    def _line_search(self, x, p, gf, energy, a, load, inertia, reach, seen=None):
         """Backtracking (Armijo) along the step ``p`` on the free DOFs, capped to a
         largest nodal move of ``reach`` (a trust region: the linear response to a
         muscle's pull can overshoot far into the skull and the guard). (t, full step,
         the energy, gradient and contacts there when t = 1, else None); t = 0 when no
-        decrease was found."""
+        decrease was found. ``seen``: the ratios at ``x`` (``energy``'s)."""
         slope = float(gf @ p)
         if not slope < 0:
             return 0.0, None, None
@@ -905,29 +912,67 @@ class Simulation:
         if longest > reach:
             step *= reach / longest
             slope *= reach / longest
-        s_now, turns_now = self._ratios(x), self._skin_turns(x)
+        s_now, turns_now = seen if seen is not None else (self._ratios(x), self._skin_turns(x))
         t = 1.0
         for _ls in range(LINE_SEARCH):
             trial_x = x + t * step
             # fraction to the boundary (as interior-point methods do): no corner loses
             # more than 3/4 of its Jacobian in one step, so none jumps past the guard;
             # nor does a skin triangle within its guard
-            s_new, turns = self._ratios(trial_x), self._skin_turns(trial_x)
-            if (s_new < FRACTION * s_now).any() or (
-                    (turns < FRACTION * turns_now) & (turns < SKIN_GUARD)).any():
+            seen_there = self._short_of_boundary(trial_x, s_now, turns_now)
+            if seen_there is None:
                 t *= 0.5
                 continue
             # the full step is taken most often: its gradient too, for the next step
             there = None
             if t == 1.0:
                 kept = {}
-                there = (*self.energy(trial_x, a, load, True, inertia, parts=kept), kept)
-            trial = there[0] if there is not None else self.energy(trial_x, a, load, False,
-                                                                   inertia)
+                there = (*self.energy(trial_x, a, load, True, inertia, parts=kept,
+                                      seen=seen_there), kept)
+            trial = there[0] if there is not None else self.energy(
+                trial_x, a, load, False, inertia, seen=seen_there)
             if trial <= energy + 1e-4 * t * slope:
+                if t == 1.0:
+                    better = self._interpolated(x, step, slope, energy, trial, s_now,
+                                                turns_now, a, load, inertia)
+                    if better is not None:
+                        return better
                 return t, step, there
             t *= 0.5
         return 0.0, None, None
+
+    def _short_of_boundary(self, x, s_now, turns_now):
+        """The ratios at ``x`` (corners, skin triangles), or None when a step to ``x``
+        goes past the fraction to the boundary."""
+        s_new = self._ratios(x)
+        if (s_new < FRACTION * s_now).any():
+            return None
+        turns = self._skin_turns(x)
+        if ((turns < FRACTION * turns_now) & (turns < SKIN_GUARD)).any():
+            return None
+        return s_new, turns
+
+    def _interpolated(self, x, step, slope, energy, trial, s_now, turns_now, a, load,
+                      inertia):
+        """A full step accepted but overshooting the minimum along it (springs stiffen
+        past their biphasic strain; the first step from rest, on the rest Hessian, often
+        goes half as far again): the minimum of the quadratic through E(0), E'(0) and
+        E(1), if it lies below ``OVERSHOOT`` and the energy is lower there. As the line
+        search returns; None to keep the full step. A Newton step fewer on a muscle's
+        steady state."""
+        curvature = trial - energy - slope
+        if not curvature > 0:
+            return None
+        t = -slope / (2.0 * curvature)
+        if not 0.1 <= t < OVERSHOOT:  # under 0.1 the model's fit is not to be trusted
+            return None
+        trial_x = x + t * step
+        seen = self._short_of_boundary(trial_x, s_now, turns_now)
+        if seen is None:
+            return None
+        kept = {}
+        there = (*self.energy(trial_x, a, load, True, inertia, parts=kept, seen=seen), kept)
+        return (t, step, there) if there[0] < trial else None
 
     def _force_scale(self, a, load):
         f = float(np.sum(a * np.array([m.force for m in self.muscles.muscles]))) \

@@ -29,6 +29,14 @@ def _row_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(cross(u.T, v.T).T)
 
 
+def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The cross product along the last axis, broadcast (np.cross's checks cost more
+    than its arithmetic on small arrays)."""
+    return np.stack([u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1],
+                     u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2],
+                     u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], axis=-1)
+
+
 def relative_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(F, 6) corner Jacobians over |triangle normal| x |pillar|: the sine of each
     pillar's angle to its triangle's plane (positive when proper)."""
@@ -337,37 +345,36 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         q[idx] = x.reshape(-1, 3)
         return q
 
-    # Every corner's gradient goes through one bincount per axis, in the order np.add.at
-    # would add them (the same sums to the last bit, without add.at's cost).
-    order = np.concatenate([prisms[:, j] for k in range(3) for j in (k, 1, 2, 0, k)])
+    corners = outer[prisms]  # (P, 3, 3): the face triangles' corners
+    order = prisms.ravel()
     n_points = len(start)
+    weight_scale = weight / scale[:, None]
 
     def energy(x):
+        # the three corners of every prism at once: the objective is evaluated thousands
+        # of times on a few hundred prisms, where numpy's per-call cost is most of it
         q = unpack(x)
-        qa, qb, qc = (q[prisms[:, k]] for k in range(3))
-        e1, e2 = qb - qa, qc - qa
-        n_in = _row_cross(e1, e2)
-        total = 0.0
-        outer_parts, inner_parts, own_parts = [], [], []
-        for k, pk in enumerate((a, b, c)):
-            w = pk - q[prisms[:, k]]  # the pillar at corner k
-            # outer corner: J = n_out . w, dJ/dq_k = -n_out
-            short = np.maximum(BARRIER - np.einsum("ij,ij->i", n_out, w) / scale, 0.0)
-            total += weight * np.sum(short ** 2)
-            outer_parts.append((2 * weight * short / scale)[:, None] * n_out)
-            # inner corner: J = (e1 x e2) . w
-            short = np.maximum(BARRIER - np.einsum("ij,ij->i", n_in, w) / scale, 0.0)
-            total += weight * np.sum(short ** 2)
-            coef = (-2 * weight * short / scale)[:, None]
-            gb, gc = _row_cross(e2, w), _row_cross(w, e1)
-            inner_parts += [coef * gb, coef * gc, -coef * (gb + gc)]
-            own_parts.append(-coef * n_in)
-        # np.add.at's order: per corner k, the outer term, then b, c, a, then its own
-        parts = []
-        for k in range(3):
-            parts += [outer_parts[k], *inner_parts[3 * k:3 * k + 3], own_parts[k]]
-        values = np.concatenate(parts)
-        grad = np.stack([np.bincount(order, values[:, i], n_points) for i in range(3)], 1)
+        inside = q[prisms]  # (P, 3, 3)
+        w = corners - inside  # the pillars
+        e1, e2 = inside[:, 1] - inside[:, 0], inside[:, 2] - inside[:, 0]
+        n_in = _last_cross(e1, e2)
+        # the face triangle's corners, J = n_out . w (dJ/dq_k = -n_out), and the inner
+        # triangle's, J = (e1 x e2) . w_k
+        short_out = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_out) / scale[:, None],
+                               0.0)
+        short_in = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_in) / scale[:, None],
+                              0.0)
+        total = weight * (float(np.sum(short_out ** 2)) + float(np.sum(short_in ** 2)))
+        c_out, c_in = 2 * weight_scale * short_out, -2 * weight_scale * short_in
+        g = c_out[:, :, None] * n_out[:, None, :] - c_in[:, :, None] * n_in[:, None, :]
+        # through the inner normal: dJ/dq_b = e2 x w, dJ/dq_c = w x e1, dJ/dq_a the rest
+        gb = np.einsum("pk,pkj->pj", c_in, _last_cross(e2[:, None, :], w))
+        gc = np.einsum("pk,pkj->pj", c_in, _last_cross(w, e1[:, None, :]))
+        g[:, 1] += gb
+        g[:, 2] += gc
+        g[:, 0] -= gb + gc
+        g = g.reshape(-1, 3)
+        grad = np.stack([np.bincount(order, g[:, i], n_points) for i in range(3)], 1)
         r = q[idx] - outer[idx]
         lr = np.linalg.norm(r, axis=1)
         change = (lr - length[idx]) / ref
