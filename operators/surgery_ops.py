@@ -57,6 +57,7 @@ class FACETISSUE_OT_add_bone_segment(bpy.types.Operator):
         tied = vertices[segs.tied_vertices(ms)[vertices]]
         pivot = ms.positions[2 * ms.n + tied].mean(axis=0)  # the middle of its bone
         obj = add_segment(context, self.name, self.vertex_group, pivot)
+        cache.warm()  # the skull's pieces and the rest factorisation: the prediction's start
         self.report({'INFO'}, f"{obj.name}: {len(vertices)} vertices ({len(tied)} tied to the "
                     "bone) ride on it; move or turn it, then Predict Soft Tissue")
         return {'FINISHED'}
@@ -87,6 +88,7 @@ class FACETISSUE_OT_suggest_bone_segments(bpy.types.Operator):
         for seg in suggested:
             parent = add_segment(context, seg.name, seg.name, seg.pivot,
                                  parent=parent if seg.name == segs.CHIN else None)
+        cache.warm()  # the first prediction costs what later ones do
         self.report({'INFO'}, ", ".join(f"{segment_object_name(s.name)} ({len(s.vertices)} "
                                         "vertices)" for s in suggested))
         return {'FINISHED'}

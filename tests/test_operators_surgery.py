@@ -107,6 +107,9 @@ def test_the_chin_advanced_and_the_jaw_opened(bpy_scene, skull_scene):
     s = open_scene(bpy, skull_scene)
     face = s.face
     assert bpy.ops.facetissue.suggest_bone_segments() == {'FINISHED'}
+    # issue 21: the segments placed, the model is warmed for the first prediction
+    cache = module("operators.motion_model").cache
+    assert cache.bone.factorisations == 1 and "static" in cache.bone._shared["factors"]
     coll = bpy.data.collections["FT Segments"]
     mandible, chin = bpy.data.objects["FT Segment Mandible"], bpy.data.objects["FT Segment Chin"]
     assert {mandible.name, chin.name} <= {o.name for o in coll.objects}
@@ -118,7 +121,9 @@ def test_the_chin_advanced_and_the_jaw_opened(bpy_scene, skull_scene):
     forward[2] = 0.0
     forward /= np.linalg.norm(forward)
     chin.location = (np.array(chin.location) + forward * 6 * MM).tolist()
+    warmed = cache.bone
     assert bpy.ops.facetissue.predict_soft_tissue() == {'FINISHED'}
+    assert cache.bone is warmed  # the prediction used the warmed simulation
     d = np.linalg.norm(key_motion(face, "FT Prediction"), axis=1) / MM
     print(s.surgery_report)
     print(f"chin +6 mm: pogonion {d[POGONION]:.2f} mm, upper lip {d[LABRALE_SUPERIUS]:.2f}, "
