@@ -5,7 +5,7 @@ import csv
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA, SIEMENS_DICOM, core, ft
+from conftest import ROOT, SHARED_DATA, SIEMENS_DICOM, core, ft
 
 pytestmark = pytest.mark.bpy
 MM = 1e-3
@@ -80,20 +80,18 @@ def csv_rows(path):
         return list(csv.DictReader(fh))
 
 
-@pytest.mark.slow
-@pytest.mark.data(SIEMENS_DICOM, MEDIAPIPE_OBJ)
-def test_siemens_bone_only_gives_its_face_back(registered, tmp_path):
-    """The Siemens phantom's CT stripped to its bone, MediaPipe's face rebuilt on it,
-    against the phantom's own skin from the full CT."""
-    bpy = registered
-    full = core.progress.run(core.ct_import.import_ct(str(SIEMENS_DICOM), target_faces=100000))
+def bone_only_face(bpy, ct_path, tmp_path, name):
+    """A CT stripped to its bone, MediaPipe's face rebuilt on it by the reconstruct
+    command: (its distances to the CT's own skin (from the full CT), the best constant
+    depth over that bone for the same skin points and the share it puts within 2.5 mm)."""
+    full = core.progress.run(core.ct_import.import_ct(str(ct_path), target_faces=100000))
     skin_v, skin_t = full.skin.vertices.astype(np.float64), full.skin.faces.astype(np.int64)
     ct = write_ct(stripped(full.volume), tmp_path / "bone")
-    out = tmp_path / "siemens.blend"
+    out = tmp_path / f"{name}.blend"
     code = ops("pipeline").main(["reconstruct", "--ct", str(ct), "--face", str(MEDIAPIPE_OBJ),
                                  "--out", str(out)])
     assert code == 0 and out.exists()
-    rows = csv_rows(tmp_path / "siemens_thickness.csv")
+    rows = csv_rows(tmp_path / f"{name}_thickness.csv")
     assert len(rows) == 16 and all(r["source"].startswith("Hona and Stephan") for r in rows)
     bpy.ops.wm.open_mainfile(filepath=str(out))
     s = bpy.context.scene.facetissue
@@ -109,17 +107,43 @@ def test_siemens_bone_only_gives_its_face_back(registered, tmp_path):
     foot = np.einsum("kj,kjc->kc", bary, ev[et[tri]])
     offset, share = core.reconstruction.best_constant_offset(
         np.linalg.norm(on_skin - foot, axis=1) / MM)
-    print(f"Siemens bone only: {stats.text()}; best constant offset {offset:.2f} mm puts "
+    print(f"{name} bone only: {stats.text()}; best constant offset {offset:.2f} mm puts "
           f"{share:.0%} within 2.5 mm")
-    # Measured: median 4.25 mm, 33% within 2.5 mm, 90% 9.95 mm; the best constant offset
-    # (9.00 mm) 52%. Far from the issue's goal (1.5 mm, 80%): this phantom's tissue is not
-    # the T-Table's (zygion 3.3 mm against 7.5, gonion 4-7 against 12.5) and its thin
-    # nasal and orbital bones do not survive the bone threshold (nasion and rhinion 14 mm
-    # over the closed exo-surface, against 6 and 3). Pinned so that a change shows.
-    assert 3.8 * MM < stats.median < 4.7 * MM and 0.29 < stats.within < 0.37
-    assert 8.5 < offset < 10 and 0.5 < share < 0.6
     pegs = [o for o in bpy.data.collections["FT Pegs"].objects]
     assert len(pegs) == 16 and s.tissue is not None
+    return stats, offset, share
+
+
+@pytest.mark.slow
+@pytest.mark.data(SIEMENS_DICOM, MEDIAPIPE_OBJ)
+def test_siemens_bone_only_gives_its_face_back(registered, tmp_path):
+    """The Siemens phantom's CT stripped to its bone, MediaPipe's face rebuilt on it,
+    against the phantom's own skin from the full CT."""
+    stats, offset, share = bone_only_face(registered, SIEMENS_DICOM, tmp_path, "siemens")
+    # Measured: median 4.01 mm, 33% within 2.5 mm, 90% 9.90 mm; the best constant offset
+    # (9.25 mm) 53% (at stop 27: 4.25 mm, 33%, 9.95 mm; 9.00 mm, 52%). Far from the
+    # issue's goal (1.5 mm, 80%): this phantom's tissue is not the T-Table's (zygion
+    # 3.3 mm against 7.5, gonion 4-7 against 12.5) and its thin nasal and orbital bones do
+    # not survive the bone threshold (nasion and rhinion 14 mm over the closed
+    # exo-surface, against 6 and 3). Pinned so that a change shows.
+    assert 3.8 * MM < stats.median < 4.7 * MM and 0.29 < stats.within < 0.37
+    assert 8.5 < offset < 10 and 0.5 < share < 0.6
+
+
+@pytest.mark.slow
+@pytest.mark.data(MEDIAPIPE_OBJ)
+def test_a_real_heads_bone_gives_its_face_back(registered, tmp_path):
+    """A real human head (VTK's headsq, a quarter of its resolution: tests/data) stripped
+    to its bone, MediaPipe's face rebuilt on it, against that head's own skin."""
+    ct = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
+    stats, offset, share = bone_only_face(registered, ct, tmp_path, "headsq")
+    # Measured: median 2.20 mm, 55% within 2.5 mm, 90% 4.67 mm (published computer
+    # reconstructions: 54-77% within 2.5 mm); the best constant offset (6.0 mm) 50%. The
+    # issue's goal (1.5 mm, 80%) is not met: the errors are of shape, not of depth (their
+    # signed median +0.7 mm, the 10th and 90th percentiles -3.7 and +3.5 mm).
+    assert 2.0 * MM < stats.median < 2.4 * MM and 0.51 < stats.within < 0.59
+    assert 4.3 * MM < stats.p90 < 5.1 * MM
+    assert 5.5 <= offset <= 6.5 and 0.45 < share < 0.55
 
 
 @pytest.fixture
