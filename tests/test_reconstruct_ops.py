@@ -111,7 +111,32 @@ def bone_only_face(bpy, ct_path, tmp_path, name):
           f"{share:.0%} within 2.5 mm")
     pegs = [o for o in bpy.data.collections["FT Pegs"].objects]
     assert len(pegs) == 16 and s.tissue is not None
-    return stats, offset, share
+    return stats, offset, share, (skin_v, skin_t)
+
+
+def oracle_pegs(bpy, skin_v, skin_t):
+    """Each peg's tip moved along its arrow to the true skin (a ray from its foot onto
+    the CT's own skin), the face reconstructed again: (its distances' stats, the pegs
+    whose ray met the skin)."""
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+
+    tree = BVHTree.FromPolygons(skin_v.tolist(), skin_t.tolist())
+    moved = 0
+    for peg in bpy.data.collections["FT Pegs"].objects:
+        foot = np.array(peg["ft_foot"])
+        out = np.array(peg.matrix_world.translation) - foot
+        out /= np.linalg.norm(out)
+        hit = tree.ray_cast(Vector(foot), Vector(out))[0]
+        if hit is not None:
+            peg.location = np.array(hit).tolist()
+            moved += 1
+    bpy.context.view_layer.update()
+    assert bpy.ops.facetissue.reconstruct_face() == {'FINISHED'}
+    s, m = bpy.context.scene.facetissue, md()
+    world, tris = m.world_vertices(s.face).astype(np.float64), m.mesh_triangles(s.face.data)
+    return core.reconstruction.distance_stats(face_distances(world, tris, skin_v, skin_t)[0]), \
+        moved
 
 
 @pytest.mark.slow
@@ -119,7 +144,7 @@ def bone_only_face(bpy, ct_path, tmp_path, name):
 def test_siemens_bone_only_gives_its_face_back(registered, tmp_path):
     """The Siemens phantom's CT stripped to its bone, MediaPipe's face rebuilt on it,
     against the phantom's own skin from the full CT."""
-    stats, offset, share = bone_only_face(registered, SIEMENS_DICOM, tmp_path, "siemens")
+    stats, offset, share, _skin = bone_only_face(registered, SIEMENS_DICOM, tmp_path, "siemens")
     # Measured: median 4.01 mm, 33% within 2.5 mm, 90% 9.90 mm; the best constant offset
     # (9.25 mm) 53% (at stop 27: 4.25 mm, 33%, 9.95 mm; 9.00 mm, 52%). Far from the
     # issue's goal (1.5 mm, 80%): this phantom's tissue is not the T-Table's (zygion
@@ -136,7 +161,7 @@ def test_a_real_heads_bone_gives_its_face_back(registered, tmp_path):
     """A real human head (VTK's headsq, a quarter of its resolution: tests/data) stripped
     to its bone, MediaPipe's face rebuilt on it, against that head's own skin."""
     ct = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
-    stats, offset, share = bone_only_face(registered, ct, tmp_path, "headsq")
+    stats, offset, share, skin = bone_only_face(registered, ct, tmp_path, "headsq")
     # Measured: median 2.20 mm, 55% within 2.5 mm, 90% 4.67 mm (published computer
     # reconstructions: 54-77% within 2.5 mm); the best constant offset (6.0 mm) 50%. The
     # issue's goal (1.5 mm, 80%) is not met: the errors are of shape, not of depth (their
@@ -144,6 +169,12 @@ def test_a_real_heads_bone_gives_its_face_back(registered, tmp_path):
     assert 2.0 * MM < stats.median < 2.4 * MM and 0.51 < stats.within < 0.59
     assert 4.3 * MM < stats.p90 < 5.1 * MM
     assert 5.5 <= offset <= 6.5 and 0.45 < share < 0.55
+    # The table's depths are most of it: with every peg at this head's own depth (an
+    # oracle; gnathion's ray misses the skin), the face comes to 1.51 mm, 74%, 4.10 mm.
+    oracle, moved = oracle_pegs(registered, *skin)
+    print(f"headsq, pegs at the true depths: {oracle.text()}")
+    assert moved == 15
+    assert 1.35 * MM < oracle.median < 1.65 * MM and 0.70 < oracle.within < 0.78
 
 
 @pytest.fixture
