@@ -709,7 +709,8 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
 def test_conjugate_gradients_by_hand():
     """On 2 x 2 systems: the exact preconditioner converges in one step (even to a zero
     tolerance: a residual of exactly 0 counts); one iteration allowed stops at the limit;
-    the identity converges in two; negative curvature (exactly zero or below) goes on to the
+    the identity converges in two, or in one where the residual's largest component is
+    enough; negative curvature (exactly zero or below) goes on to the
     trust region's edge, or gives the preconditioned residual when there is no room."""
     pcg = core.simulation._pcg
     a = np.diag([2.0, 4.0])
@@ -723,6 +724,14 @@ def test_conjugate_gradients_by_hand():
     x, k, status = pcg(lambda v: spd @ v, lambda r: r, np.array([1.0, -1.0]), 1e-10, 5)
     assert (k, status) == (2, "converged")
     np.testing.assert_allclose(x, np.linalg.solve(spd, [1.0, -1.0]), rtol=1e-12)
+    # enough: by hand, one step (alpha 2/3) leaves the residual (-1/3, -1/3), whose 2-norm
+    # is above the tolerance but no component above 1/3 + 1e-9: converged there
+    x, k, status = pcg(lambda v: spd @ v, lambda r: r, np.array([1.0, -1.0]), 1e-10, 5,
+                       enough=1 / 3 + 1e-9)
+    assert (k, status) == (1, "converged")
+    np.testing.assert_allclose(x, [2 / 3, -2 / 3], rtol=1e-15)
+    assert pcg(lambda v: spd @ v, lambda r: r, np.array([1.0, -1.0]), 1e-10, 5,
+               enough=1 / 3 - 1e-9)[1] == 2
     flip = np.diag([1.0, -1.0])
     x, k, status = pcg(lambda v: flip @ v, lambda r: r, np.array([1.0, 1.0]), 1e-10, 5, 0.5)
     assert (k, status) == (1, "negative")  # p.Hp = 1 - 1 = 0 exactly
@@ -974,6 +983,32 @@ def test_following_a_bones_translation_translates_the_tissue():
     np.testing.assert_allclose(out, target, atol=1e-9)
     same = sim.follow(ms.positions, a, ms.positions.copy(), lu)
     np.testing.assert_array_equal(same, ms.positions)
+
+
+def test_the_last_newton_steps_conjugate_gradients_stop_at_enough():
+    """The phantom's face (420 vertices) over its skull, four linear muscles at full
+    activation (bench_simulation's, smaller): the last Newton step's conjugate gradients
+    stop once no component of the linear residual is above half the tolerance (measured:
+    6 Newton steps, 25 CG, the last step 7; by the 2-norm alone 8)."""
+    case = tissue_cases.ellipsoid_case(core, 400)
+    ms = build(core.export.TissueModel(case.outer, case.inner, case.triangles))
+    nearest = core.registration.bvh_nearest(case.exo_vertices, case.exo_triangles)
+    xz = case.outer[:, [0, 2]] * 1000
+    muscles = []
+    for side in (1, -1):
+        for name, head, tail in (("cheek", (50, 10), (25, -30)), ("brow", (30, 75), (30, 45))):
+            ends = [int(np.argmin(np.linalg.norm(xz - [side * x, z], axis=1)))
+                    for x, z in (head, tail)]
+            m = core.muscles.linear_muscle(ms, f"{name}.{side}", *ends, nearest,
+                                           zone_angle=np.radians(15), force=8.0)
+            m.fall_off_end = 1.3 * m.length
+            muscles.append(m)
+    sim = core.simulation.Simulation(ms, muscles, nearest)
+    solve = core.simulation.steady_state(sim, {m.name: 1.0 for m in muscles})
+    print([(f"{r:.2e}", t, k) for r, t, k, _c, _s, _reach in solve.history])
+    assert solve.converged and solve.residual < solve.tolerance
+    assert (solve.iterations, solve.linear_iterations) == (6, 25)
+    assert solve.history[-1][2] == 7
 
 
 def test_a_steady_states_newton_path_as_measured():

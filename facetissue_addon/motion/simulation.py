@@ -151,11 +151,12 @@ def inverted_prisms(ms: MassSpring, positions: np.ndarray,
     return np.bincount(prism, bad, len(ms.triangles)) > 0
 
 
-def _pcg(matvec, precondition, b, tolerance, max_iterations, reach=np.inf):
+def _pcg(matvec, precondition, b, tolerance, max_iterations, reach=np.inf, enough=0.0):
     """Preconditioned conjugate gradients for H x = b, truncated as in Steihaug's
     trust-region Newton-CG: at negative curvature the step goes on along that direction
-    to the trust region's edge (a largest component of ``reach``). (x, iterations,
-    status) with status "converged", "negative" or "limit"."""
+    to the trust region's edge (a largest component of ``reach``). Converged at a
+    residual of ``tolerance`` of |b|, or once no component of it is above ``enough``.
+    (x, iterations, status) with status "converged", "negative" or "limit"."""
     x = np.zeros_like(b)
     r = b.copy()
     z = precondition(r)
@@ -175,7 +176,7 @@ def _pcg(matvec, precondition, b, tolerance, max_iterations, reach=np.inf):
         alpha = rz / pq
         x += alpha * p
         r -= alpha * q
-        if np.linalg.norm(r) <= target:
+        if np.linalg.norm(r) <= target or np.abs(r).max() <= enough:
             return x, k, "converged"
         z = precondition(r)
         rz_new = r @ z
@@ -848,7 +849,10 @@ class Simulation:
             # linear residual of half of it (its 2-norm bounds the largest force) is enough
             tol = min(0.1, max(np.sqrt(solve.residual / scale),
                                0.5 * tolerance * scale / max(float(np.linalg.norm(gf)), 1e-300)))
-            p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach)
+            # and a linear residual whose largest force is half the tolerance is enough
+            # (the 2-norm bounds it from above, often tenfold on a face's DOFs)
+            p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach,
+                                0.5 * tolerance * scale)
             solve.linear_iterations += k
             t, step, there = 0.0, None, None
             if status != "limit":
