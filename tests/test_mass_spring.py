@@ -95,6 +95,14 @@ def test_corner_and_wedge_major_are_inverse_transposes():
     back = msm.wedge_major(cm)
     assert back.flags.c_contiguous
     np.testing.assert_array_equal(back, a)
+    # gathered a corner at a time: the same array, for wedges of 6 corners or 3
+    points = np.random.default_rng(2).normal(size=(40, 3))
+    for width in (6, 3):
+        wedges = np.random.default_rng(width).integers(0, 40, (25, width))
+        got = msm.corners_of(points, wedges)
+        assert got.shape == (width, 3, 25) and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, msm.corner_major(points[wedges]))
+        assert got[width - 1, 2, 7] == points[wedges[7, width - 1], 2]
 
 
 def test_volume_scale_floors_at_a_quarter_of_the_median():

@@ -104,7 +104,7 @@ def wedge_volumes(points: np.ndarray, wedges: np.ndarray,
     """Signed volume of each wedge (positive when its lower triangle's right-hand normal
     points toward the upper one) by the divergence theorem over its closed surface;
     with ``gradient``, also d(volume)/d(corner), (W, 6, 3)."""
-    p = corner_major(points[wedges])
+    p = corners_of(points, wedges)
     p -= p.mean(axis=0)  # volumes are small next to the coordinates
     volume = np.zeros(len(wedges))
     grad = np.zeros_like(p) if gradient else None
@@ -118,6 +118,20 @@ def wedge_volumes(points: np.ndarray, wedges: np.ndarray,
     if gradient:
         return volume / 6.0, wedge_major(grad) / 6.0
     return volume / 6.0
+
+
+def corners_of(points: np.ndarray, wedges: np.ndarray) -> np.ndarray:
+    """(K, 3, W): ``corner_major(points[wedges])``, gathered a corner at a time from the
+    points' coordinates as rows (eight times faster: no strided transpose of the whole
+    gather)."""
+    rows = np.ascontiguousarray(np.asarray(points, np.float64).T)
+    index = np.ascontiguousarray(np.asarray(wedges).T)
+    out = np.empty((len(index), 3, index.shape[1]))
+    for k, corner in enumerate(index):
+        # 'clip': numpy buffers a take into ``out`` that may raise (the indices are the
+        # model's own nodes)
+        np.take(rows, corner, axis=1, out=out[k], mode="clip")
+    return out
 
 
 def corner_major(a: np.ndarray) -> np.ndarray:
@@ -211,20 +225,23 @@ def build(model, params: MassSpringParameters | None = None) -> MassSpring:
     held = np.concatenate([np.ones(len(t), bool), ~sliding[t].any(axis=1)])
     wedge_prism = np.tile(np.arange(len(t)), 2)[held]
     springs = np.concatenate([g for _k, g in groups])
-    kinds = np.array([k for k, g in groups for _ in range(len(g))])
-    constant = np.concatenate([np.full(len(g), params.constants[k]) for k, g in groups])
+    # each spring's kind as its group's number (70k strings made and sorted one by one
+    # cost more than the rest of the build)
+    code = np.repeat(np.arange(len(groups)), [len(g) for _k, g in groups])
+    constant = np.array([params.constants[k] for k, _g in groups])[code]
     rest = np.linalg.norm(positions[springs[:, 0]] - positions[springs[:, 1]], axis=1)
     used = np.zeros(3 * n, bool)
     used[wedges.ravel()] = True
     keep = (rest > 1e-9) & used[springs[:, 0]] & used[springs[:, 1]]
-    springs, rest, constant, kinds = springs[keep], rest[keep], constant[keep], kinds[keep]
+    springs, rest, constant, code = springs[keep], rest[keep], constant[keep], code[keep]
+    kinds = np.array([k for k, _g in groups])[code]
     # Near-zero pillars (a prism shortened to almost nothing by a fix) would make a
     # spring stiffer and a node lighter without bound, and the stable time step with
     # them: stiffness uses at least a quarter of the typical length of its kind, and a
     # node weighs at least a tenth of the typical node of its layer.
     floor = np.zeros(len(rest))
-    for kind in np.unique(kinds):
-        sel = kinds == kind
+    for group in np.unique(code):
+        sel = code == group
         floor[sel] = 0.25 * np.median(rest[sel])
     stiffness = constant / np.maximum(rest, floor)
     fixed = (layers == BONE) | ~used

@@ -60,7 +60,7 @@ from .mass_spring import (
     WEDGE_FACES,
     WEDGE_WEIGHTS,
     MassSpring,
-    corner_major,
+    corners_of,
     volume_scale,
     wedge_volumes,
 )
@@ -349,15 +349,26 @@ class Simulation:
     # -- energy, gradient, Hessian -------------------------------------------------------
 
     def _springs(self, x):
-        d = x[self.j] - x[self.i]
+        """(d, length, u, tension, stiffness along u, energy) of the springs at ``x``.
+        Past its biphasic strain a spring's energy k e^2 / 2 gains (beta - k) (e - e_c)^2
+        / 2: the same as the piecewise form, worked on the few springs past it only."""
+        # np.take along the rows: four times numpy's fancy indexing of (M, 3) arrays
+        d = np.take(x, self.j, axis=0) - np.take(x, self.i, axis=0)
         length = np.linalg.norm(d, axis=1)
         u = d / np.maximum(length, 1e-15)[:, None]
         e = length - self.ms.rest_length
-        over = e > self.e_c
-        tension = np.where(over, self.k * self.e_c + self.beta * (e - self.e_c), self.k * e)
-        energy = np.where(over, 0.5 * self.k * self.e_c ** 2 + self.k * self.e_c * (e - self.e_c)
-                          + 0.5 * self.beta * (e - self.e_c) ** 2, 0.5 * self.k * e * e)
-        return d, length, u, tension, np.where(over, self.beta, self.k), float(energy.sum())
+        tension = self.k * e
+        energy = 0.5 * float(np.dot(tension, e))
+        kt = self.k
+        over = np.flatnonzero(e > self.e_c)
+        if len(over):
+            past = e[over] - self.e_c[over]
+            extra = (self.beta[over] - self.k[over]) * past
+            tension[over] += extra
+            energy += 0.5 * float(np.dot(extra, past))
+            kt = self.k.copy()
+            kt[over] = self.beta[over]
+        return d, length, u, tension, kt, energy
 
     def _skull_surface(self, nearest):
         """Each free node's piece of exo-surface, fixed for the simulation: the
@@ -423,7 +434,7 @@ class Simulation:
 
     def _distance(self, x):
         """The free nodes' signed distances to their piece of exo-surface and gradients."""
-        d = x[self.free] - self.skull_point
+        d = np.take(x, self.free, axis=0) - self.skull_point
         sd = np.einsum("kij,kj->ki", self.skull_shape, d)
         phi = np.einsum("ij,ij->i", d, self.skull_normal) + 0.5 * np.einsum("ij,ij->i", d, sd)
         return phi, self.skull_normal + sd
@@ -482,7 +493,7 @@ class Simulation:
     def _skin_turns(self, x):
         """(T,) each guarded skin triangle's area along its rest normal over its rest area
         (1 at rest, 0 at a right angle, negative when turned over)."""
-        a, b, c = (x[self.skin_tris[:, k]] for k in range(3))
+        a, b, c = (np.take(x, self.skin_tris[:, k], axis=0) for k in range(3))
         return np.einsum("ij,ij->i", np.cross(b - a, c - a), self.skin_normal) / self.skin_area
 
     def _skin_guard(self, x, derivatives: bool = True, s=None):
@@ -632,7 +643,7 @@ class Simulation:
         excess = self.kv * (vol - self.ms.rest_volume)
         bent = np.flatnonzero(np.abs(vol - self.ms.rest_volume)
                               > 1e-3 * volume_scale(self.ms.rest_volume))
-        dense = excess[bent, None, None] * _volume_hessian(x[wedges[bent]])
+        dense = excess[bent, None, None] * _volume_hessian(np.take(x, wedges[bent], axis=0))
         _e, g_wedges, g_j, first, second = parts["guard"] if parts else self._guard(x)
         if len(g_wedges):
             gj = g_j.reshape(len(g_wedges), 6, 18)
@@ -677,10 +688,10 @@ class Simulation:
             hd = u_rows * ((u_rows[0] * dv[0] + u_rows[1] * dv[1] + u_rows[2] * dv[2]) * radial) \
                 + geo * dv
             out = np.asarray(self.C @ hd.T)
-            vw = full[wedges].reshape(len(wedges), 18)
+            vw = np.take(full, wedges, axis=0).reshape(len(wedges), 18)
             hv = (np.einsum("wi,wi->w", g.reshape(len(wedges), 18), vw))[:, None] * gw
             if len(bent):
-                hv[bent] += np.matmul(dense, vw[bent].reshape(-1, 18, 1))[:, :, 0]
+                hv[bent] += np.matmul(dense, np.take(vw, bent, axis=0)[:, :, None])[:, :, 0]
             out += np.asarray(self.W @ hv.reshape(-1, 3))
             if len(g_wedges):
                 gv = np.matmul(g_dense, full[g_wedges].reshape(-1, 18, 1))[:, :, 0]
@@ -697,7 +708,8 @@ class Simulation:
                     for c in range(3):
                         out[:, c] += sign * np.bincount(lp[:, end], f[:, c], m)
             out[fixed] = 0.0
-            return (out[free] + np.einsum("kij,kj->ki", blocks, v.reshape(-1, 3))).ravel()
+            return (np.take(out, free, axis=0)
+                    + np.einsum("kij,kj->ki", blocks, v.reshape(-1, 3))).ravel()
 
         return matvec
 
@@ -990,7 +1002,7 @@ def _corners(x: np.ndarray, wedges: np.ndarray, gradient: bool = True):
     """Each wedge's six corner Jacobians as ``tissue.corner_jacobians`` defines them (the
     upper triangle's normal, then the lower's, against the three pillars), (G, 6), and
     with ``gradient`` their gradients with respect to the six nodes, (G, 6, 6, 3)."""
-    p = corner_major(x[wedges])  # (6, 3, G)
+    p = corners_of(x, wedges)  # (6, 3, G)
     pillars = p[3:] - p[:3]
     jac = np.zeros((6, len(wedges)))
     grad = np.zeros((6, 6, 3, len(wedges))) if gradient else None
