@@ -382,7 +382,10 @@ class Simulation:
             self.allowed = self.allowed_rest
             return
         x0 = self.x0[self.free]
-        q, nrm = nearest(x0)
+        # a node is as near the exo-surface as its pillar's bone end is, where that lies
+        # on it (most do): a bound the tree prunes by (the same points either way)
+        pillar = np.linalg.norm(x0 - self.x0[2 * self.n + self.free % self.n], axis=1)
+        q, nrm = nearest(x0, within=1.01 * float(pillar.max(initial=0.0)) + 1e-6)
         nrm = np.asarray(nrm, np.float64)
         facing = np.einsum("ij,ij->i", x0 - q, nrm)
         side = 1.0 if np.median(facing) >= 0 else -1.0  # normals pointing out
