@@ -861,11 +861,10 @@ class Simulation:
                 break
             matvec = self._operator(x, a, contact, inertia_diag, parts)
             # Eisenstat-Walker's forcing, but no tighter than the tolerance needs: a
-            # linear residual of half of it (its 2-norm bounds the largest force) is enough
+            # linear residual whose largest force is half of it is enough (checked as
+            # such: its 2-norm bounds that force from above, often tenfold on a face)
             tol = min(0.1, max(np.sqrt(solve.residual / scale),
                                0.5 * tolerance * scale / max(float(np.linalg.norm(gf)), 1e-300)))
-            # and a linear residual whose largest force is half the tolerance is enough
-            # (the 2-norm bounds it from above, often tenfold on a face's DOFs)
             p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach,
                                 0.5 * tolerance * scale)
             solve.linear_iterations += k
@@ -920,8 +919,9 @@ class Simulation:
         """Backtracking (Armijo) along the step ``p`` on the free DOFs, capped to a
         largest nodal move of ``reach`` (a trust region: the linear response to a
         muscle's pull can overshoot far into the skull and the guard). (t, full step,
-        the energy, gradient and contacts there when t = 1, else None); t = 0 when no
-        decrease was found. ``seen``: the ratios at ``x`` (``energy``'s)."""
+        the energy, gradient and contacts there when t = 1 or the overshoot's minimum
+        (``_interpolated``), else None); t = 0 when no decrease was found. ``seen``: the
+        ratios at ``x`` (``energy``'s)."""
         slope = float(gf @ p)
         if not slope < 0:
             return 0.0, None, None
