@@ -116,8 +116,10 @@ def steady(blend: str) -> dict:
     assert bpy.ops.facetissue.bake_expression(preset="smile") == {'FINISHED'}
     t_cold = time.perf_counter() - t
     sim = cache.simulation
+    # the same expression again, the model kept: what the first costs more (an expression
+    # of another preset takes another number of Newton steps: smile 31, browRaise 16)
     t = time.perf_counter()
-    assert bpy.ops.facetissue.bake_expression(preset="browRaise") == {'FINISHED'}
+    assert bpy.ops.facetissue.bake_expression(preset="smile") == {'FINISHED'}
     t_warm = time.perf_counter() - t
     hessian = sim.hessian(sim.x0, np.zeros(len(sim.muscles.muscles)))
     rhs = np.ones(hessian.shape[0])
@@ -185,8 +187,8 @@ def main():
                   f"triangles: {ray['tree']:.2f} s)")
             print(f"  first steady state ({solve['nodes']:,} nodes) against a direct solve "
                   f"{solve['cold']:6.2f} / {solve['direct']:.2f} s  ratio "
-                  f"{solve['cold'] / solve['direct']:.2f} (goal <= 0.5 s; the next "
-                  f"{solve['warm']:.2f} s)")
+                  f"{solve['cold'] / solve['direct']:.2f} (goal <= 0.5 s; the same "
+                  f"expression again {solve['warm']:.2f} s)")
             print(f"  LOCAL on the tissue (30 mm cap)              "
                   f"{steps.get('LOCAL fix', np.nan):6.2f} s (goal <= 3 s)")
             print(f"  {mine['fix']}")
