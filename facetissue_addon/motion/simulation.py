@@ -79,7 +79,12 @@ STEP_FORCE_TOLERANCE, STEP_STEP_TOLERANCE = 1e-4, 1e-6
 STALL_TOLERANCE = 1e-3  # of that sum: converged too when the step has become this small
 SKULL_PROBE = 3e-3  # m: the exo-surface's curvature is measured this far around a node
 REACH_START, REACH_MAX = 1e-2, 2e-2  # m: the trust region on a Newton step's largest move
-CG_LIMIT = 40  # conjugate-gradient iterations per Newton step; past half, factorise anew
+CG_LIMIT = 40  # conjugate-gradient iterations per Newton step
+# past this many, the factorisation is far from the Hessian: factorise anew. Measured: a
+# factorisation costs 15-26 iterations (10k and 1.4k nodes), but a fresh one shortens the
+# steps after it too: MediaPipe's presets take 428 Newton steps (455 past 20), the 3,612-
+# vertex chin prediction 2.8 s warm (3.2-3.8 s)
+REFACTOR = 14
 LINE_SEARCH = 20  # halvings
 OVERSHOOT = 0.75  # a full step whose quadratic fit has its minimum below this goes there
 
@@ -872,7 +877,7 @@ class Simulation:
             if status != "limit":
                 t, step, there = self._line_search(x, p, gf, energy, a, load, inertia, reach,
                                                    parts.get("seen"))
-            if t == 0.0 or k > CG_LIMIT // 2:
+            if t == 0.0 or k > REFACTOR:
                 # far from the factorised Hessian (large strains, the skull, a prism near
                 # folding): factorise its positive part here, step with it, and keep it
                 # as the preconditioner
