@@ -186,7 +186,7 @@ def test_live_preview_follows_the_activations(bpy_scene, skull_scene):
     for a in np.linspace(0.1, 1.0, 10):
         zygomaticus.activation = float(a)
     print(f"live preview: {preview.sim.factorisations - made} factorisations in 10 updates")
-    # as docs/guide-animate.md says: 1 under the bpy module, 2 in Blender 4.3 (measured)
+    # as docs/guide-animate.md says: 2 under the bpy module and in Blender 4.3 (measured)
     assert preview.sim.factorisations - made <= 2
     assert bpy.ops.facetissue.live_preview() == {'FINISHED'} and not s.live_preview
     assert "FT Live" not in face.data.shape_keys.key_blocks
