@@ -639,7 +639,7 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
           f"out, {len(sim.loose)} vertices carried along")
     sim_mod, mus = core.simulation, core.muscles
     lm = core.mediapipe.muscle_landmarks()
-    results, gaps, turns = {}, {}, {}
+    results, gaps, turns, steps = {}, {}, {}, 0
     upper = np.array(core.mediapipe.UPPER_LIP_INNER[1:-1])
     lower = np.array(core.mediapipe.LOWER_LIP_INNER[1:-1])
     for name in mus.PRESETS:  # every preset at full activation
@@ -657,8 +657,13 @@ def test_mediapipe_expressions_are_plausible(mediapipe):
         assert gap > 0.5, name  # measured: 0.69 mm at the least (mouthFrownRight)
         assert np.array_equal(solve.positions[ms.fixed], ms.positions[ms.fixed])
         results[name] = (solve.skin - ms.positions[:ms.n]) / MM
+        steps += solve.iterations
         print(f"{name}: {solve.iterations} Newton steps, largest skin move "
               f"{np.linalg.norm(results[name], axis=1).max():.1f} mm")
+    # measured: 428 Newton steps over the 20 presets (455 factorising anew only past 20
+    # conjugate-gradient iterations a step, not 14)
+    print(f"{steps} Newton steps in all")
+    assert 418 <= steps <= 438
     print("the lips' smallest gap (mm):", {k: round(v, 2) for k, v in gaps.items()})
     print("the skin's smallest turn:", {k: round(v, 3) for k, v in turns.items()})
     # measured: the lips' gap 0.69 mm at the least (mouthFrownRight); the skin's guard

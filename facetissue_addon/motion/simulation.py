@@ -987,8 +987,8 @@ class Simulation:
         curvature = trial - energy - slope
         if not curvature > 0:
             return None
-        t = -slope / (2.0 * curvature)
-        if not 0.1 <= t < OVERSHOOT:  # under 0.1 the model's fit is not to be trusted
+        t = -slope / (2.0 * curvature)  # at least 1/2: Armijo has E(1) below E(0)
+        if not t < OVERSHOOT:
             return None
         trial_x = x + t * step
         seen = self._short_of_boundary(trial_x, s_now, turns_now)
