@@ -86,22 +86,22 @@ def test_wedge_volume_gradients_are_central_differences():
                 assert grad[w, k, c] == pytest.approx(fd, rel=1e-6, abs=1e-14)
 
 
-def test_corner_and_wedge_major_are_inverse_transposes():
+def test_corners_of_and_wedge_major_are_inverse_transposes():
     msm = core.mass_spring
     a = np.arange(2 * 6 * 3, dtype=float).reshape(2, 6, 3)
-    cm = msm.corner_major(a)
+    cm = msm.corners_of(a.reshape(-1, 3), np.arange(12).reshape(2, 6))
     assert cm.shape == (6, 3, 2) and cm.flags.c_contiguous
     assert cm[4, 1, 1] == a[1, 4, 1]
     back = msm.wedge_major(cm)
     assert back.flags.c_contiguous
     np.testing.assert_array_equal(back, a)
-    # gathered a corner at a time: the same array, for wedges of 6 corners or 3
+    # random wedges of 6 corners or 3: undone, the gather is numpy's own points[wedges]
     points = np.random.default_rng(2).normal(size=(40, 3))
     for width in (6, 3):
         wedges = np.random.default_rng(width).integers(0, 40, (25, width))
         got = msm.corners_of(points, wedges)
         assert got.shape == (width, 3, 25) and got.flags.c_contiguous
-        np.testing.assert_array_equal(got, msm.corner_major(points[wedges]))
+        np.testing.assert_array_equal(msm.wedge_major(got), points[wedges])
         assert got[width - 1, 2, 7] == points[wedges[7, width - 1], 2]
 
 

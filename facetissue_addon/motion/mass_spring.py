@@ -121,9 +121,10 @@ def wedge_volumes(points: np.ndarray, wedges: np.ndarray,
 
 
 def corners_of(points: np.ndarray, wedges: np.ndarray) -> np.ndarray:
-    """(K, 3, W): ``corner_major(points[wedges])``, gathered a corner at a time from the
-    points' coordinates as rows (eight times faster: no strided transpose of the whole
-    gather)."""
+    """(K, 3, W) contiguous: each wedge corner's coordinates a row (so the vector
+    arithmetic runs over contiguous memory), gathered a corner at a time from the
+    points' coordinates as rows (eight times faster than a strided transpose of
+    ``points[wedges]``)."""
     rows = np.ascontiguousarray(np.asarray(points, np.float64).T)
     index = np.ascontiguousarray(np.asarray(wedges).T)
     out = np.empty((len(index), 3, index.shape[1]))
@@ -134,14 +135,8 @@ def corners_of(points: np.ndarray, wedges: np.ndarray) -> np.ndarray:
     return out
 
 
-def corner_major(a: np.ndarray) -> np.ndarray:
-    """(W, K, 3) to a contiguous (K, 3, W): each corner's coordinate a row, so the
-    vector arithmetic runs over contiguous memory."""
-    return np.ascontiguousarray(np.transpose(a, (1, 2, 0)))
-
-
 def wedge_major(a: np.ndarray) -> np.ndarray:
-    """The inverse of ``corner_major``."""
+    """(K, 3, W) (``corners_of``'s layout) to a contiguous (W, K, 3)."""
     return np.ascontiguousarray(np.transpose(a, (2, 0, 1)))
 
 

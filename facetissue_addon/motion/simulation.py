@@ -868,8 +868,7 @@ class Simulation:
             # Eisenstat-Walker's forcing, but no tighter than the tolerance needs: a
             # linear residual whose largest force is half of it is enough (checked as
             # such: its 2-norm bounds that force from above, often tenfold on a face)
-            tol = min(0.1, max(np.sqrt(solve.residual / scale),
-                               0.5 * tolerance * scale / max(float(np.linalg.norm(gf)), 1e-300)))
+            tol = min(0.1, np.sqrt(solve.residual / scale))
             p, k, status = _pcg(matvec, lu.solve, -gf, tol, CG_LIMIT, reach,
                                 0.5 * tolerance * scale)
             solve.linear_iterations += k

@@ -30,11 +30,10 @@ def _row_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The cross product along the last axis, broadcast (np.cross's checks cost more
-    than its arithmetic on small arrays)."""
-    return np.stack([u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1],
-                     u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2],
-                     u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], axis=-1)
+    """``geometry.cross`` along the last axis, broadcast, laid out as its inputs (einsum
+    sums another layout in another order)."""
+    return np.ascontiguousarray(
+        np.moveaxis(cross(np.moveaxis(u, -1, 0), np.moveaxis(v, -1, 0)), 0, -1))
 
 
 def relative_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -332,10 +331,10 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
     from scipy.optimize import minimize
 
     prisms = triangles[region[triangles].any(axis=1)]
-    a, b, c = (outer[prisms[:, k]] for k in range(3))
-    n_out = np.cross(b - a, c - a)
+    corners = outer[prisms]  # (P, 3, 3): the face triangles' corners
+    n_out = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     scale = np.linalg.norm(n_out, axis=1) * length[prisms].mean(axis=1)
-    scale = np.maximum(scale, 1e-300)
+    scale = np.maximum(scale, 1e-300)[:, None]
     idx = np.flatnonzero(region)
     ref = float(np.mean(length[idx]))
     start = inner.copy()
@@ -345,10 +344,9 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         q[idx] = x.reshape(-1, 3)
         return q
 
-    corners = outer[prisms]  # (P, 3, 3): the face triangles' corners
     order = prisms.ravel()
     n_points = len(start)
-    weight_scale = weight / scale[:, None]
+    weight_scale = weight / scale
 
     def energy(x):
         # the three corners of every prism at once: the objective is evaluated thousands
@@ -360,10 +358,8 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         n_in = _last_cross(e1, e2)
         # the face triangle's corners, J = n_out . w (dJ/dq_k = -n_out), and the inner
         # triangle's, J = (e1 x e2) . w_k
-        short_out = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_out) / scale[:, None],
-                               0.0)
-        short_in = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_in) / scale[:, None],
-                              0.0)
+        short_out = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_out) / scale, 0.0)
+        short_in = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_in) / scale, 0.0)
         total = weight * (float(np.sum(short_out ** 2)) + float(np.sum(short_in ** 2)))
         c_out, c_in = 2 * weight_scale * short_out, -2 * weight_scale * short_in
         g = c_out[:, :, None] * n_out[:, None, :] - c_in[:, :, None] * n_in[:, None, :]
