@@ -681,3 +681,21 @@ def test_thickness_from_a_scan_run_is_the_ct_skin_runs(bpy_scene, siemens_face, 
     # a sliver of the re-meshed scan, at mso left) it was 0.149 / 0.836 mm. What is left:
     # the two faces lie 0.35 mm apart along the skin (median), 0.6 mm at sm.
     assert np.median(diff) < 0.12 * MM and diff.max() < 0.45 * MM  # the goal: 0.5 mm
+
+
+@pytest.mark.slow
+@pytest.mark.data(MEDIAPIPE_OBJ)
+def test_local_on_a_real_heads_tissue_as_measured(bpy_scene, tmp_path):
+    """Issue 21's LOCAL on a real head: VTK's headsq (tests/data) through the headless
+    pipeline, MediaPipe's face adapted onto its CT skin, T_max 30 mm. Its nose-base
+    pillars end on the exo-surface's fill over the nasal aperture (docs/limits.md): they
+    are shortened, and the tissue loses 8.3% (the goal is 5%)."""
+    ct = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
+    r = ops("pipeline").run_pipeline(str(ct), str(MEDIAPIPE_OBJ), str(tmp_path / "headsq.blend"),
+                                     None, max_thickness=0.03)
+    print(f"headsq tissue: {r['fix']}")
+    # measured: 126 -> 0 inverted, mean 9.61 -> 8.81 mm, 25 pillars shortened by 74%
+    fixed = re.match(r"126 -> 0 inverted prisms, mean thickness 9.61 -> ([\d.]+) mm", r["fix"])
+    assert fixed and abs(float(fixed[1]) - 8.81) <= 0.03
+    shortened = re.search(r"(\d+) pillars shortened as a last resort, by (\d+)%", r["fix"])
+    assert shortened and abs(int(shortened[1]) - 25) <= 2 and abs(int(shortened[2]) - 74) <= 3

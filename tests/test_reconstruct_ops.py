@@ -151,8 +151,8 @@ def test_siemens_bone_only_gives_its_face_back(registered, tmp_path):
     # 3.3 mm against 7.5, gonion 4-7 against 12.5) and its thin nasal and orbital bones do
     # not survive the bone threshold (nasion and rhinion 14 mm over the closed
     # exo-surface, against 6 and 3). Pinned so that a change shows.
-    assert 3.8 * MM < stats.median < 4.7 * MM and 0.29 < stats.within < 0.37
-    assert 8.5 < offset < 10 and 0.5 < share < 0.6
+    assert 3.85 * MM < stats.median < 4.2 * MM and 0.31 < stats.within < 0.35
+    assert 9.0 <= offset <= 9.5 and 0.51 < share < 0.55
 
 
 @pytest.mark.slow
@@ -166,15 +166,15 @@ def test_a_real_heads_bone_gives_its_face_back(registered, tmp_path):
     # reconstructions: 54-77% within 2.5 mm); the best constant offset (6.0 mm) 50%. The
     # issue's goal (1.5 mm, 80%) is not met: the errors are of shape, not of depth (their
     # signed median +0.7 mm, the 10th and 90th percentiles -3.7 and +3.5 mm).
-    assert 2.0 * MM < stats.median < 2.4 * MM and 0.51 < stats.within < 0.59
-    assert 4.3 * MM < stats.p90 < 5.1 * MM
-    assert 5.5 <= offset <= 6.5 and 0.45 < share < 0.55
+    assert 2.1 * MM < stats.median < 2.3 * MM and 0.53 < stats.within < 0.57
+    assert 4.5 * MM < stats.p90 < 4.85 * MM
+    assert 5.75 <= offset <= 6.25 and 0.48 < share < 0.52
     # The table's depths are most of it: with every peg at this head's own depth (an
     # oracle; gnathion's ray misses the skin), the face comes to 1.51 mm, 74%, 4.10 mm.
     oracle, moved = oracle_pegs(registered, *skin)
     print(f"headsq, pegs at the true depths: {oracle.text()}")
     assert moved == 15
-    assert 1.35 * MM < oracle.median < 1.65 * MM and 0.70 < oracle.within < 0.78
+    assert 1.45 * MM < oracle.median < 1.57 * MM and 0.72 < oracle.within < 0.76
 
 
 @pytest.fixture
