@@ -23,15 +23,10 @@ MARGIN = 1e-3
 KEEPS = ("THICKNESS", "BONE")
 
 
-def _row_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """np.cross of (n, 3) arrays, to the last bit (geometry.cross on their columns), laid
-    out as np.cross's: einsum and norm sum another layout in another order."""
-    return np.ascontiguousarray(cross(u.T, v.T).T)
-
-
 def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``geometry.cross`` along the last axis, broadcast, laid out as its inputs (einsum
-    sums another layout in another order)."""
+    """np.cross along the last axis, broadcast, to the last bit (geometry.cross on the
+    coordinates), laid out as np.cross's: einsum and norm sum another layout in another
+    order."""
     return np.ascontiguousarray(
         np.moveaxis(cross(np.moveaxis(u, -1, 0), np.moveaxis(v, -1, 0)), 0, -1))
 
@@ -42,7 +37,7 @@ def relative_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarr
     a, b, c = (outer[triangles[:, k]] for k in range(3))
     ai, bi, ci = (inner[triangles[:, k]] for k in range(3))
     out = []
-    for n in (_row_cross(b - a, c - a), _row_cross(bi - ai, ci - ai)):
+    for n in (_last_cross(b - a, c - a), _last_cross(bi - ai, ci - ai)):
         ln = np.linalg.norm(n, axis=1)
         for p in (a - ai, b - bi, c - ci):
             out.append(np.einsum("ij,ij->i", n, p)
