@@ -1,16 +1,17 @@
 """Small geometry shared by the steps: points in triangles."""
 
-from itertools import chain, repeat
+from itertools import chain
 from operator import itemgetter
 
 import numpy as np
 
 
-def bvh_closest(tree, points: np.ndarray, within: float | None = None) -> np.ndarray:
+def bvh_closest(tree, points: np.ndarray, within=None) -> np.ndarray:
     """(K, 2, 3): each point's closest point on a BVHTree's surface and that face's normal.
-    ``within``: a distance most points are known to be within, searched first (the tree
-    then prunes most of its nodes); a point farther searches it all. The same points
-    either way."""
+    ``within``: a distance most points are known to be within (a number, or one for each
+    point), searched first (the tree then prunes most of its nodes); a point farther
+    searches within four and sixteen times that, then all of it. The same points either
+    way."""
     find = tree.find_nearest
     # BVHTree answers one point at a time: plain tuples in and out, and map's loop, keep
     # the Python around the queries small (numpy rows made into Vectors, one by one,
@@ -19,9 +20,16 @@ def bvh_closest(tree, points: np.ndarray, within: float | None = None) -> np.nda
     if within is None:
         found = list(map(find, listed))
     else:
-        found = list(map(find, listed, repeat(within)))
-        for k in [k for k, f in enumerate(found) if f[0] is None]:
-            found[k] = find(listed[k])
+        reach = np.broadcast_to(np.asarray(within, np.float64), (len(listed),))
+        found = list(map(find, listed, reach.tolist()))
+        # (a search of all of a fine exo-surface costs as much as a hundred near ones)
+        for times in (4.0, 16.0, None):
+            far = [k for k, f in enumerate(found) if f[0] is None]
+            if not far:
+                break
+            for k in far:
+                found[k] = find(listed[k]) if times is None else find(listed[k],
+                                                                       times * reach[k])
     # one stream of floats: numpy takes a list of Vector pairs apart six times slower
     return np.fromiter(chain.from_iterable(chain.from_iterable(map(itemgetter(0, 1), found))),
                        np.float64, 6 * len(found)).reshape(-1, 2, 3)

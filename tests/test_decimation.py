@@ -2,7 +2,6 @@
 import goes on. Its results are bit-identical to decimating here; a worker that dies or
 cannot start costs nothing but the time."""
 
-import io
 import os
 
 import numpy as np
@@ -26,27 +25,6 @@ def _border(faces):
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
     uniq, counts = np.unique(edges, axis=0, return_counts=True)
     return uniq[counts == 1]
-
-
-def test_arrays_cross_a_pipe_exactly():
-    d = core.decimation
-    arrays = [np.arange(12, dtype=np.int32).reshape(4, 3), np.array([0.25]),
-              np.zeros((0, 3), np.float64), np.linspace(-1, 1, 7).astype(">f4")]
-    buf = io.BytesIO()
-    d._write(buf, *arrays)
-    buf.seek(0)
-    got = d._read(buf, 4)
-    for a, b in zip(arrays, got):
-        assert a.dtype == b.dtype and a.shape == b.shape
-        np.testing.assert_array_equal(a, b)
-    assert got[0].flags.writeable
-    with pytest.raises(EOFError):
-        d._read(buf, 1)
-    cut = io.BytesIO(buf.getvalue()[:-3])  # the last array's bytes cut short
-    with pytest.raises(EOFError, match="inside an array"):
-        d._read(cut, 4)
-    with pytest.raises(EOFError, match="inside a header"):
-        d._read(io.BytesIO(b"<f8 2"), 1)
 
 
 def test_the_worker_gives_exactly_what_decimating_here_gives():
@@ -159,14 +137,14 @@ def test_a_process_that_is_not_the_worker_is_never_sent_a_chunk(monkeypatch, tmp
     fake = tmp_path / "python-fake"
     fake.write_text("#!/bin/sh\nexec sleep 30\n")
     fake.chmod(0o755)
-    monkeypatch.setattr(d.sys, "executable", str(fake))
-    monkeypatch.setattr(d, "HELLO_WAIT", 0.5)
+    monkeypatch.setattr(core.worker.sys, "executable", str(fake))
+    monkeypatch.setattr(core.worker, "HELLO_WAIT", 0.5)
     worker = d.DecimationWorker()
     assert worker.alive
     v, f = _open_sheet(10)
     assert not worker.submit(v, f, 0.5)
     assert not worker.alive and worker.proc is None
-    monkeypatch.setattr(d.sys, "executable", "/usr/bin/blender")
+    monkeypatch.setattr(core.worker.sys, "executable", "/usr/bin/blender")
     assert d.DecimationWorker().proc is None  # not a Python: not even started
 
 

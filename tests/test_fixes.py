@@ -637,6 +637,44 @@ def test_local_fix_keeps_the_thickness_where_scaling_thins_it():
 
 
 @pytest.mark.bpy
+def test_the_second_start_runs_beside_the_first_and_gives_what_it_gives_here(monkeypatch):
+    """LOCAL's second start (turning from where the rays met the wall) runs in a worker
+    process while the first (from the slid inner points) runs here. Made to fail, the
+    first start hands over to the worker's result, the same to the last bit as the
+    second start run here after it; a worker that dies costs nothing but the time."""
+    fx = core.fixes
+    verts, tris = ridge_face(slope=0.3)
+    model = build((verts, tris), plane_wall())
+    wall = wall_of(*plane_wall())
+    turn = fx.turn_pillars
+
+    def first_start_fails(outer, inner, triangles, topo, length=None, patience=8, **kw):
+        q = turn(outer, inner, triangles, topo, length, patience=patience, **kw)
+        return inner if patience == 8 else q  # the first start: no turn at all
+
+    monkeypatch.setattr(fx, "turn_pillars", first_start_fails)
+    results = []
+    result = core.worker.Worker.result
+
+    def spy(self):
+        results.append(result(self))
+        return results[-1]
+
+    monkeypatch.setattr(core.worker.Worker, "result", spy)
+    here = fx.fix_locally(verts, model.inner, tris, wall, parallel=False)
+    assert not results
+    beside = fx.fix_locally(verts, model.inner, tris, wall)
+    assert len(results) == 1 and results[0] is not None  # the worker's turn was taken
+    assert here.after == 0 and here.turned > 0
+    np.testing.assert_array_equal(beside.inner, here.inner)
+    assert beside.summary == here.summary
+    # a worker that is not there (it died, or cannot start): turned here instead
+    monkeypatch.setattr(core.worker.Worker, "submit", lambda self, *a, **k: False)
+    np.testing.assert_array_equal(fx.fix_locally(verts, model.inner, tris, wall).inner,
+                                  here.inner)
+
+
+@pytest.mark.bpy
 def test_a_fold_of_the_face_is_reported_not_hidden():
     verts, tris, k = folded_face()
     inner = verts - [0.0, 0.0, 0.005]

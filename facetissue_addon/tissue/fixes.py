@@ -9,8 +9,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FaceTissueError
-from ..geometry import bvh_closest, cross
+from ..geometry import bvh_closest
 from ..threads import one_blas_thread
+from ..worker import Worker
 from .prisms import Topology, fan_fronts, inverted_prisms, topology
 
 # -- fixing inverted prisms --------------------------------------------------------------------
@@ -24,11 +25,18 @@ KEEPS = ("THICKNESS", "BONE")
 
 
 def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """np.cross along the last axis, broadcast, to the last bit (geometry.cross on the
-    coordinates), laid out as np.cross's: einsum and norm sum another layout in another
-    order."""
-    return np.ascontiguousarray(
-        np.moveaxis(cross(np.moveaxis(u, -1, 0), np.moveaxis(v, -1, 0)), 0, -1))
+    """np.cross along the last axis, broadcast, to the last bit (the same products and
+    differences as geometry.cross), without np.cross's axis bookkeeping: untangle calls
+    it thousands of times on a few hundred rows, where that costs more than the
+    arithmetic."""
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    np.multiply(u[..., 1], v[..., 2], out=out[..., 0])
+    out[..., 0] -= u[..., 2] * v[..., 1]
+    np.multiply(u[..., 2], v[..., 0], out=out[..., 1])
+    out[..., 1] -= u[..., 0] * v[..., 2]
+    np.multiply(u[..., 0], v[..., 1], out=out[..., 2])
+    out[..., 2] -= u[..., 1] * v[..., 0]
+    return out
 
 
 def relative_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -77,8 +85,9 @@ class Wall:
         farther away search it all. The same points either way."""
         return Wall(self._bvh, near)
 
-    def project(self, points: np.ndarray) -> np.ndarray:
-        return bvh_closest(self._bvh, points, self.near)[:, 0]
+    def project(self, points: np.ndarray, within: np.ndarray | None = None) -> np.ndarray:
+        """Closest points; ``within``: a bound on each point's distance, when known."""
+        return bvh_closest(self._bvh, points, self.near if within is None else within)[:, 0]
 
     def cast(self, origins: np.ndarray, directions: np.ndarray):
         """Front-facing hits along each ray: (points, found)."""
@@ -314,6 +323,14 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     return q
 
 
+def turn_pillars_arrays(outer, inner, tris, triangles, length, fan, patience):
+    """The worker's task (``worker.Worker``): ``turn_pillars`` from ``inner`` over the
+    topology of ``triangles``, with ``patience`` as a one-number array."""
+    topo = topology(triangles, len(outer))
+    return (turn_pillars(outer, inner, tris, topo, length, patience=int(patience[0]),
+                         fan=fan),)
+
+
 BARRIER = 0.05  # the relative corner Jacobian untangle aims at, above MARGIN
 
 
@@ -339,8 +356,8 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         q[idx] = x.reshape(-1, 3)
         return q
 
-    order = prisms.ravel()
     n_points = len(start)
+    outer_idx = outer[idx]
     weight_scale = weight / scale
 
     def energy(x):
@@ -356,18 +373,24 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         short_out = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_out) / scale, 0.0)
         short_in = np.maximum(BARRIER - np.einsum("pkj,pj->pk", w, n_in) / scale, 0.0)
         total = weight * (float(np.sum(short_out ** 2)) + float(np.sum(short_in ** 2)))
-        c_out, c_in = 2 * weight_scale * short_out, -2 * weight_scale * short_in
-        g = c_out[:, :, None] * n_out[:, None, :] - c_in[:, :, None] * n_in[:, None, :]
+        # the gradient from the prisms near the barrier only: the others add zeros
+        rows = np.flatnonzero(np.max(short_out + short_in, axis=1))
+        ws, w, e1, e2 = weight_scale[rows], w[rows], e1[rows], e2[rows]
+        c_out, c_in = 2 * ws * short_out[rows], -2 * ws * short_in[rows]
+        n_in = n_in[rows]
+        g = c_out[:, :, None] * n_out[rows, None, :] - c_in[:, :, None] * n_in[:, None, :]
         # through the inner normal: dJ/dq_b = e2 x w, dJ/dq_c = w x e1, dJ/dq_a the rest
         gb = np.einsum("pk,pkj->pj", c_in, _last_cross(e2[:, None, :], w))
         gc = np.einsum("pk,pkj->pj", c_in, _last_cross(w, e1[:, None, :]))
         g[:, 1] += gb
         g[:, 2] += gc
         g[:, 0] -= gb + gc
-        g = g.reshape(-1, 3)
-        grad = np.stack([np.bincount(order, g[:, i], n_points) for i in range(3)], 1)
-        r = q[idx] - outer[idx]
-        lr = np.linalg.norm(r, axis=1)
+        # one bincount over (point, axis): each sum in the same order as one per axis
+        on = (3 * prisms[rows])[:, :, None] + np.arange(3)
+        grad = np.bincount(on.ravel(), g.ravel(), 3 * n_points).reshape(-1, 3) if len(rows) \
+            else np.zeros((n_points, 3))  # (bincount of nothing counts in integers)
+        r = x.reshape(-1, 3) - outer_idx
+        lr = np.sqrt(np.add.reduce(r * r, axis=1))  # np.linalg.norm's sum, without its checks
         change = (lr - length[idx]) / ref
         total += np.sum(change ** 2)
         grad[idx] += (2 * change / ref)[:, None] * r / np.maximum(lr, 1e-300)[:, None]
@@ -445,12 +468,14 @@ def on_wall_at_length(outer: np.ndarray, near: np.ndarray, length: np.ndarray, w
     """For each skin point, the point of the wall at ``length`` from it nearest ``near``:
     alternating projections onto the wall and onto the sphere (they meet, as each
     pillar's own ray met the wall at that length)."""
-    x = near.copy()
+    x, bound = near.copy(), None
     for _ in range(iterations):
-        x = wall.project(x)
-        r = x - outer
+        on = wall.project(x, bound)
+        r = on - outer
         x = outer + r * (length / np.maximum(np.linalg.norm(r, axis=1), 1e-300))[:, None]
-    return wall.project(x)
+        # x is as near the wall as the point it came from: a bound the tree prunes by
+        bound = np.linalg.norm(x - on, axis=1) * (1 + 1e-9) + 1e-12
+    return wall.project(x, bound)
 
 
 def untangle_shortened(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
@@ -481,7 +506,8 @@ def untangle_shortened(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarr
 
 def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
                 wall: Wall | None = None, on_wall: np.ndarray | None = None,
-                keep: str = "THICKNESS", shortest: float = 0.0, change: float = 0.1) -> Fix:
+                keep: str = "THICKNESS", shortest: float = 0.0, change: float = 0.1,
+                parallel: bool = True) -> Fix:
     """Fix inverted prisms without thinning the tissue (the report's future work).
 
     1. Turn the pillars that cross, each keeping its length (``turn_pillars``): the
@@ -503,6 +529,8 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
 
     ``wall`` is the exo-surface; ``on_wall`` the inner points that lie on it (all when
     None). Only the inner points of inverted prisms and of rings around them move.
+    ``parallel``: the second start of step 1 in a worker process (else here, after the
+    first, when that leaves prisms improper); the same result either way.
     """
     if keep not in KEEPS:
         raise FaceTissueError(f"unknown keep {keep!r}: use one of {', '.join(KEEPS)}")
@@ -520,23 +548,35 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
                    unfixable=int(unfixable.sum()))
     tris = triangles[fixable]
     fan, frontal = fan_fronts(outer, tris)  # the face does not move: once for every step
-    starts = [(inner, 40)]
-    if wall is not None:
-        # the inner points move by a fraction of their pillars: most stay that near
-        wall = wall.within(0.3 * float(np.median(length)))
-        on_wall = np.ones(n, bool) if on_wall is None else np.asarray(on_wall, bool)
-        starts.insert(0, (relax_on_wall(outer, inner, tris, topo, wall, on_wall, length), 8))
     # Turning from the slid inner points first, over as few rings as helps; where that
     # leaves a prism improper (a fold the sliding made harder), from where the rays met
-    # the wall, smoothing as far as it takes.
-    best = None
-    for slid, patience in starts:
-        q = turn_pillars(outer, slid, tris, topo, length, patience=patience, fan=fan)
-        count = int(_improper(outer, q, tris).sum())
-        if best is None or count < best[0]:
-            best = (count, q, slid)
-        if not count:
-            break
+    # the wall, smoothing as far as it takes. The second start runs beside the first in
+    # a worker process (the same result to the last bit), so it costs no time when needed.
+    second = None
+    if wall is not None and parallel:
+        second = Worker(".tissue.fixes:turn_pillars_arrays", ("numpy", "scipy", "threadpoolctl"))
+        if not second.submit(outer, inner, tris, triangles, length, fan, np.array([40]),
+                             block=False):
+            second = None
+    try:
+        best = None
+        if wall is not None:
+            # the inner points move by a fraction of their pillars: most stay that near
+            wall = wall.within(0.3 * float(np.median(length)))
+            on_wall = np.ones(n, bool) if on_wall is None else np.asarray(on_wall, bool)
+            slid = relax_on_wall(outer, inner, tris, topo, wall, on_wall, length)
+            q = turn_pillars(outer, slid, tris, topo, length, patience=8, fan=fan)
+            best = (int(_improper(outer, q, tris).sum()), q, slid)
+        if best is None or best[0]:
+            got = second.result() if second is not None else None
+            q = got[0] if got is not None else \
+                turn_pillars(outer, inner, tris, topo, length, patience=40, fan=fan)
+            count = int(_improper(outer, q, tris).sum())
+            if best is None or count < best[0]:
+                best = (count, q, inner)
+    finally:
+        if second is not None:
+            second.close(wait=0)  # its result taken, or not wanted
     _count, q, slid = best
     turned = np.linalg.norm(q - slid, axis=1) > 1e-9
     q = move_toward(outer, q, slid, tris, turned)
