@@ -3,8 +3,9 @@
     make bench                       (installs vtk, a benchmark-only dependency)
     .venv/bin/python bench/bench_pipeline.py [--case siemens|synthetic ...]
 
-Cases: the Siemens head phantom series (512x512x209, from ../shared/data) and the
-synthetic phantom sampled to the same size (written as DICOM), each with MediaPipe's
+Cases: the Siemens head phantom series (512x512x209, from ../shared/data), the
+synthetic phantom sampled to the same size (written as DICOM) and, with ``--case headsq``,
+VTK's real head at a quarter of its resolution (tests/data), each with MediaPipe's
 canonical face adapted onto the CT skin, T_max 30 mm, the LOCAL fix: what
 ``blender -b --command facetissue run --ct CT --face FACE --out OUT.blend
 --max-thickness 0.03`` does, here through ``run_pipeline`` in the bpy module, in a fresh
@@ -17,7 +18,9 @@ Peers, measured in the same run on the same data:
 - the tissue's rays against a bare Python loop of BVHTree.ray_cast over the same rays on a
   tree built beforehand;
 - the first steady state of an expression (the model built, factorised, solved) against
-  one sparse direct solve (SuperLU factorisation and solve) of the model's rest Hessian.
+  one sparse direct solve (SuperLU factorisation and solve) of the model's rest Hessian;
+- LOCAL on the tissue rebuilt with the 30 mm cap against the report's SCALE fix of it, and
+  against itself with its second start run after the first in one process.
 Goals (issue 21): the whole pipeline <= 20 s, the import <= 0.15x VTK, LOCAL <= 3 s, the
 10k-node steady state <= 0.5 s cold. Timed assertions stay out of the tests; this prints.
 """
@@ -41,6 +44,7 @@ from timing import best_of  # noqa: E402
 SIEMENS = ROOT.parent / "shared" / "data" / "ct-phantom-siemens-dicom" / "dicom"
 MEDIAPIPE = (ROOT.parent / "shared" / "data" / "face-mediapipe-canonical"
              / "canonical_face_model.obj")
+HEADSQ = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"  # a real head, tiny
 SHAPE = (209, 512, 512)  # the Siemens series' slices, rows, columns
 
 
@@ -131,6 +135,34 @@ def steady(blend: str) -> dict:
             "warm": t_warm, "direct": best_of(direct)}
 
 
+def local(blend: str) -> dict:
+    """LOCAL on the pipeline's tissue rebuilt with the 30 mm cap: its second start beside
+    the first (as the pipeline runs it) and after it in one process, against the
+    report's SCALE fix of the same prisms."""
+    from devext import core, load_extension
+
+    ext = load_extension()
+    import bpy
+
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    assert bpy.ops.facetissue.build_tissue(max_thickness=0.03) == {'FINISHED'}
+    ops = __import__(f"{ext.__name__}.operators.tissue_ops", fromlist=["x"])
+    scene = __import__(f"{ext.__name__}.scene.tissue", fromlist=["x"])
+    fixes = core(ext, "fixes")
+    outer, inner, tris = scene.read_tissue(scene.tissue_object(bpy.context))
+    wall, on_wall = ops.FACETISSUE_OT_fix_inverted._wall(bpy.context, inner)
+    out = {"prisms": len(tris)}
+    for name, run in (("beside", lambda: fixes.fix_locally(outer, inner, tris, wall, on_wall)),
+                      ("serial", lambda: fixes.fix_locally(outer, inner, tris, wall, on_wall,
+                                                           parallel=False)),
+                      ("scale", lambda: fixes.fix_by_scaling(outer, inner, tris))):
+        t = time.perf_counter()
+        fix = run()
+        out[name] = time.perf_counter() - t
+        out[name + "_summary"] = fix.summary
+    return out
+
+
 def _child(flag: str, *args: str) -> dict:
     run = subprocess.run([sys.executable, __file__, flag, *args], check=True,
                          capture_output=True, text=True, env={**os.environ})
@@ -141,11 +173,11 @@ def _child(flag: str, *args: str) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--case", action="append", choices=["siemens", "synthetic"])
-    for hidden in ("--ours", "--rays", "--steady"):
+    parser.add_argument("--case", action="append", choices=["siemens", "synthetic", "headsq"])
+    for hidden in ("--ours", "--rays", "--steady", "--local"):
         parser.add_argument(hidden, nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    for flag, fn in (("ours", ours), ("rays", rays), ("steady", steady)):
+    for flag, fn in (("ours", ours), ("rays", rays), ("steady", steady), ("local", local)):
         if getattr(args, flag):
             print("BENCH " + json.dumps(fn(*getattr(args, flag)), default=str), flush=True)
             return
@@ -160,7 +192,8 @@ def main():
             if name == "siemens" and not SIEMENS.is_dir():
                 print(f"siemens: skipped, {SIEMENS} is not there")
                 continue
-            ct = str(SIEMENS) if name == "siemens" else synthetic(tmp / name)
+            ct = str(SIEMENS) if name == "siemens" else str(HEADSQ) if name == "headsq" \
+                else synthetic(tmp / name)
             blend = str(tmp / f"{name}.blend")
             mine = _child("--ours", ct, blend)
             st, vol = ct_bench.stages(ct, repeats=1)
@@ -192,6 +225,14 @@ def main():
             print(f"  LOCAL on the tissue (30 mm cap)              "
                   f"{steps.get('LOCAL fix', np.nan):6.2f} s (goal <= 3 s)")
             print(f"  {mine['fix']}")
+            fix = _child("--local", blend)
+            print(f"  LOCAL rebuilt, against SCALE ({fix['prisms']} prisms)      "
+                  f"{fix['beside']:6.2f} / {fix['scale']:.3f} s  ratio "
+                  f"{fix['beside'] / fix['scale']:.0f}; its second start after the first, "
+                  f"in one process: {fix['serial']:.2f} s (ratio "
+                  f"{fix['beside'] / fix['serial']:.2f})")
+            print(f"  LOCAL: {fix['beside_summary']}")
+            print(f"  SCALE: {fix['scale_summary']}")
 
 
 if __name__ == "__main__":
