@@ -33,6 +33,12 @@ def run(step: "Step[T]", report: Callable[[Progress], None] | None = None) -> T:
             report(p)
 
 
+def at_once(work: Callable[..., T], *args, **kwargs) -> "Step[T]":
+    """Quick work as a step: it reports nothing, and gives ``work(*args, **kwargs)``."""
+    yield from ()
+    return work(*args, **kwargs)
+
+
 def scaled(step: "Step[T]", start: float, stop: float) -> "Step[T]":
     """Map a sub-step's 0..1 progress into [start, stop] of its parent."""
     span = stop - start

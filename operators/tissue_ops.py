@@ -3,9 +3,10 @@ inverted prisms found and fixed."""
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 from ..facetissue_addon.errors import FaceTissueError
+from ..facetissue_addon.progress import at_once
 from ..facetissue_addon.tissue import fixes
 from ..facetissue_addon.tissue import prisms as tis
 from ..scene.attributes import (
@@ -39,7 +40,7 @@ from ..scene.tissue import (
     write_tissue,
 )
 from ..scene.views import show_colours
-from .jobs import reports_errors
+from .jobs import JobOperator, reports_errors
 
 FILL_ITEMS = [
     ('UNIFORM', "Uniform", "The report's way: the plain mean of the neighbours' thickness"),
@@ -214,12 +215,13 @@ class FACETISSUE_OT_check_prisms(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class FACETISSUE_OT_fix_inverted(bpy.types.Operator):
+class FACETISSUE_OT_fix_inverted(JobOperator, bpy.types.Operator):
     """Fix the inverted prisms by moving inner points"""
 
     bl_idname = "facetissue.fix_inverted"
     bl_label = "Fix Inverted Prisms"
     bl_options = {'REGISTER', 'UNDO'}
+    job_title = "Fixing inverted prisms"
 
     method: EnumProperty(name="Method", items=FIX_ITEMS, default='LOCAL')
     keep: EnumProperty(
@@ -229,23 +231,29 @@ class FACETISSUE_OT_fix_inverted(bpy.types.Operator):
         name="Shortest", default=0.0, min=0.0, max=1.0, subtype='FACTOR',
         description="LOCAL: pillars that turning cannot fix are shortened down to this "
         "fraction of their length at most (1: never; what is left stays for fixing by hand)")
+    use_modal: BoolProperty(options={'HIDDEN', 'SKIP_SAVE'})
 
-    @reports_errors
-    def execute(self, context):
+    def make_step(self, context):
         obj = tissue_object(context)
         outer, inner, tris = read_tissue(obj)
+        self._tissue = obj.name, outer, tris
         if self.method == 'SCALE':
-            fix = fixes.fix_by_scaling(outer, inner, tris)
-        else:
-            wall, on_wall = self._wall(context, inner)
-            fix = fixes.fix_locally(outer, inner, tris, wall, on_wall, keep=self.keep,
-                                  shortest=self.shortest)
+            return at_once(fixes.fix_by_scaling, outer, inner, tris)
+        wall, on_wall = self._wall(context, inner)
+        # LOCAL takes seconds on a real head: a step, with progress and Esc
+        return fixes.fix_locally_step(outer, inner, tris, wall, on_wall, keep=self.keep,
+                                      shortest=self.shortest)
+
+    def finish(self, context, fix):
+        name, outer, tris = self._tissue
+        obj = bpy.data.objects[name]
         with object_mode(obj):
             thickness, inverted = update_tissue(obj, outer, fix.inner, tris)
         refresh_face(context, thickness, inverted)
         context.scene.facetissue.tissue_report = fix.summary
-        self.report({'WARNING'} if fix.after else {'INFO'}, fix.summary)
-        return {'FINISHED'}
+        if fix.after:
+            self.report({'WARNING'}, fix.summary)
+        return fix.summary
 
     @staticmethod
     def _wall(context, inner):

@@ -347,9 +347,22 @@ def tissue_step():
         print(f"GUI-NOTE inverted prisms {state['inverted']} after the build, "
               f"{int(me_inv.sum())} after the hand edit")
         check(me_inv.sum() > state["inverted"], "the hand-broken prisms are found")
+        state["report"] = s.tissue_report
         with bpy.context.temp_override(window=win, area=area, region=region):
-            check(bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'},
-                  "Fix Inverted (local) runs")
+            # as the panel's button starts it: a modal job with progress and Esc
+            check(bpy.ops.facetissue.fix_inverted('INVOKE_DEFAULT', method='LOCAL')
+                  == {'RUNNING_MODAL'}, "Fix Inverted (local) runs modal")
+        return 1.0
+    if state["ticks"] == 7:
+        if s.tissue_report == state["report"] and state.setdefault("fix_waits", 0) < 20:
+            state["fix_waits"] += 1
+            state["ticks"] -= 1  # not done yet: this tick again
+            return 0.5
+        me = s.tissue.data
+        me_inv = np.zeros(len(me.polygons), bool)
+        me.attributes["prism_inverted"].data.foreach_get("value", me_inv)
+        check("-> 0 inverted prisms" in s.tissue_report and not me_inv.any(),
+              "the modal Fix Inverted ends with no inverted prism")
         print(f"GUI-NOTE {s.tissue_report}")
         path = os.path.join(tempfile.mkdtemp(), "tissue.feb")
         with bpy.context.temp_override(window=win, area=area, region=region):
@@ -357,7 +370,7 @@ def tissue_step():
                   == {'FINISHED'} and os.path.getsize(path) > 1000, "Export writes a .feb")
         scroll_sidebar(20)  # down to the Export panel
         return 0.5
-    if state["ticks"] == 7:
+    if state["ticks"] == 8:
         screenshot("gui_export_panel.png")
         state["phase"], state["ticks"] = "undo-steps", 0
     return 0.2

@@ -417,13 +417,19 @@ def test_one_crossed_pillar_of_a_small_patch_is_turned_back():
 
 
 
+def _done(value):
+    """A step that reports nothing and gives ``value``."""
+    yield from ()
+    return value
+
+
 def test_the_last_resort_shortens_by_10_percent_at_a_time(monkeypatch):
     """The one prism at s = 1 with turning left out (it would right it): every pillar of
     the inverted prism 10% shorter, once, and the prism is proper (s = 0.9 is below
     0.999); not below ``shortest`` of its length: 0.95, or 0.9995 (below the margin still,
     though not inverted)."""
     fx = core.fixes
-    monkeypatch.setattr(fx, "turn_pillars", lambda outer, q, *args, **kw: q.copy())
+    monkeypatch.setattr(fx, "turn_pillars_step", lambda outer, q, *args, **kw: _done(q.copy()))
     lengths = np.linalg.norm(PILLARS, axis=1)
     for shortest, factor, after in ((None, 0.9, 0), (0.95, 0.95, 0), (0.9995, 0.9995, 0)):
         kw = {} if shortest is None else {"shortest": shortest}  # by default down to 0
@@ -646,13 +652,13 @@ def test_the_second_start_runs_beside_the_first_and_gives_what_it_gives_here(mon
     verts, tris = ridge_face(slope=0.3)
     model = build((verts, tris), plane_wall())
     wall = wall_of(*plane_wall())
-    turn = fx.turn_pillars
+    turn = fx.turn_pillars_step
 
     def first_start_fails(outer, inner, triangles, topo, length=None, patience=8, **kw):
-        q = turn(outer, inner, triangles, topo, length, patience=patience, **kw)
+        q = yield from turn(outer, inner, triangles, topo, length, patience=patience, **kw)
         return inner if patience == 8 else q  # the first start: no turn at all
 
-    monkeypatch.setattr(fx, "turn_pillars", first_start_fails)
+    monkeypatch.setattr(fx, "turn_pillars_step", first_start_fails)
     results = []
     result = core.worker.Worker.result
 
@@ -672,6 +678,41 @@ def test_the_second_start_runs_beside_the_first_and_gives_what_it_gives_here(mon
     monkeypatch.setattr(core.worker.Worker, "submit", lambda self, *a, **k: False)
     np.testing.assert_array_equal(fx.fix_locally(verts, model.inner, tris, wall).inner,
                                   here.inner)
+
+
+@pytest.mark.bpy
+def test_local_reports_its_progress_and_a_cancel_ends_its_worker(monkeypatch):
+    """LOCAL as a step (what Fix Inverted runs modal): its progress rises from 0 to 1
+    through its stages, and its result is fix_locally's. Closed part way (Esc), while
+    its second start runs in the worker, the worker is killed at once."""
+    fx = core.fixes
+    verts, tris = gaussian_ridge("bump")
+    wall = plane_wall(size=0.3, z=-0.01)
+    model = build((verts, tris), wall)
+    step = fx.fix_locally_step(verts, model.inner, tris, wall_of(*wall))
+    seen = []
+    fix = core.progress.run(step, seen.append)
+    fractions = [p.fraction for p in seen]
+    assert fractions == sorted(fractions) and 0 <= fractions[0] and fractions[-1] <= 1
+    messages = " ".join(p.message for p in seen)
+    for stage in ("sliding inner points", "turning pillars", "putting the turned"):
+        assert stage in messages
+    np.testing.assert_array_equal(fix.inner, fx.fix_locally(verts, model.inner, tris,
+                                                            wall_of(*wall)).inner)
+    workers = []
+    init = core.worker.Worker.__init__
+
+    def kept(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        workers.append((self, self.proc))
+
+    monkeypatch.setattr(core.worker.Worker, "__init__", kept)
+    step = fx.fix_locally_step(verts, model.inner, tris, wall_of(*wall))
+    next(step)
+    (worker, proc), = workers
+    assert worker.alive
+    step.close()
+    assert proc.poll() is not None and worker.proc is None
 
 
 @pytest.mark.bpy

@@ -4,12 +4,14 @@ at their length, inner points slid along the exo-surface, shortening only as the
 resort.
 """
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import FaceTissueError
 from ..geometry import bvh_closest
+from ..progress import Progress, Step, run, scaled
 from ..threads import one_blas_thread
 from ..worker import Worker
 from .prisms import Topology, fan_fronts, inverted_prisms, topology
@@ -22,6 +24,7 @@ from .prisms import Topology, fan_fronts, inverted_prisms, topology
 # inverted prism when the fix's arrays have none.
 MARGIN = 1e-3
 KEEPS = ("THICKNESS", "BONE")
+WORKER_WAIT = 120.0  # seconds LOCAL waits for its second start before turning here
 
 
 def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -191,9 +194,14 @@ def _face_normals(outer, triangles):
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
-def relax_on_wall(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, topo: Topology,
-                  wall: Wall, on_wall: np.ndarray, length: np.ndarray, rings: int = 12,
-                  iterations: int = 100) -> np.ndarray:
+def relax_on_wall(*args, **kwargs) -> np.ndarray:
+    """``relax_on_wall_step`` run to its end."""
+    return run(relax_on_wall_step(*args, **kwargs))
+
+
+def relax_on_wall_step(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
+                       topo: Topology, wall: Wall, on_wall: np.ndarray, length: np.ndarray,
+                       rings: int = 12, iterations: int = 100) -> Step[np.ndarray]:
     """Inner points slid along the wall, each pillar keeping its length: a Laplacian
     relaxation of the inner points of the inverted prisms and rings around them, put
     back on the wall where it meets the sphere of each pillar's length. Untangles the
@@ -215,9 +223,10 @@ def relax_on_wall(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, t
     best, best_count = q.copy(), int(bad.sum())
     region = np.zeros(n, bool)
     region[triangles[bad].ravel()] = True
-    for _ring in range(rings):
+    for ring in range(rings):
         if not best_count:
             break
+        yield Progress(ring / rings, f"sliding inner points along the exo-surface, ring {ring + 1}")
         region[cols[region[rows]]] = True
         moving = region & (degree > 0) & on_wall
         if not moving.any():  # no inner point of the region on the wall: grow it
@@ -247,10 +256,15 @@ def relax_on_wall(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, t
 FRONT = 0.1  # cosine: how far in front of its face triangles a turned pillar aims
 
 
-def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, topo: Topology,
-                 length: np.ndarray | None = None, rings: int = 40,
-                 iterations: int = 10, patience: int = 8,
-                 fan: np.ndarray | None = None) -> np.ndarray:
+def turn_pillars(*args, **kwargs) -> np.ndarray:
+    """``turn_pillars_step`` run to its end."""
+    return run(turn_pillars_step(*args, **kwargs))
+
+
+def turn_pillars_step(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
+                      topo: Topology, length: np.ndarray | None = None, rings: int = 40,
+                      iterations: int = 10, patience: int = 8,
+                      fan: np.ndarray | None = None) -> Step[np.ndarray]:
     """Inner points of pillars turned, each keeping its length, until no prism is improper.
 
     Where prisms are inverted the pillars cross: their directions are smoothed over
@@ -277,11 +291,12 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
     q = inner.copy()
     region = np.zeros(n, bool)
     best, stalled = None, 0
-    for _ring in range(rings):
+    for ring in range(rings):
         bad = _improper(outer, q, triangles)
         count = int(bad.sum())
         if not count:
             break
+        yield Progress(0.3 * ring / rings, f"turning pillars: {count} prisms improper")
         # Smoothing that helps no more (a fold it cannot open): leave it to untangle.
         stalled = stalled + 1 if best is not None and count >= best else 0
         best = count if best is None else min(best, count)
@@ -314,6 +329,8 @@ def turn_pillars(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, to
         bad = _improper(outer, q, triangles)
         if not bad.any():
             break
+        yield Progress(0.3 + 0.7 * attempt / 8,
+                       f"untangling {int(bad.sum())} prisms (attempt {attempt + 1} of 8)")
         region = np.zeros(n, bool)
         region[triangles[bad].ravel()] = True
         for _ in range(2 + attempt):
@@ -504,10 +521,27 @@ def untangle_shortened(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarr
     return inner, np.zeros(len(outer), bool)
 
 
-def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
-                wall: Wall | None = None, on_wall: np.ndarray | None = None,
-                keep: str = "THICKNESS", shortest: float = 0.0, change: float = 0.1,
-                parallel: bool = True) -> Fix:
+def _second_start(second: Worker) -> Step[list | None]:
+    """The worker's turned inner points, waited for between progress reports (so a
+    cancel ends the wait); None when the worker died or hangs."""
+    deadline = time.monotonic() + WORKER_WAIT
+    while not second.ready():
+        if time.monotonic() > deadline or not second.alive:
+            return None
+        yield Progress(0.7, "turning pillars from where the rays met the exo-surface")
+        time.sleep(0.005)
+    return second.result()
+
+
+def fix_locally(*args, **kwargs) -> Fix:
+    """``fix_locally_step`` run to its end."""
+    return run(fix_locally_step(*args, **kwargs))
+
+
+def fix_locally_step(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
+                     wall: Wall | None = None, on_wall: np.ndarray | None = None,
+                     keep: str = "THICKNESS", shortest: float = 0.0, change: float = 0.1,
+                     parallel: bool = True) -> Step[Fix]:
     """Fix inverted prisms without thinning the tissue (the report's future work).
 
     1. Turn the pillars that cross, each keeping its length (``turn_pillars``): the
@@ -558,19 +592,26 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         if not second.submit(outer, inner, tris, triangles, length, fan, np.array([40]),
                              block=False):
             second = None
-    try:
+    try:  # (a cancel closes this step here too: the worker ends with it)
         best = None
         if wall is not None:
             # the inner points move by a fraction of their pillars: most stay that near
             wall = wall.within(0.3 * float(np.median(length)))
             on_wall = np.ones(n, bool) if on_wall is None else np.asarray(on_wall, bool)
-            slid = relax_on_wall(outer, inner, tris, topo, wall, on_wall, length)
-            q = turn_pillars(outer, slid, tris, topo, length, patience=8, fan=fan)
+            slid = yield from scaled(relax_on_wall_step(outer, inner, tris, topo, wall,
+                                                        on_wall, length), 0.0, 0.25)
+            q = yield from scaled(turn_pillars_step(outer, slid, tris, topo, length,
+                                                    patience=8, fan=fan), 0.25, 0.7)
             best = (int(_improper(outer, q, tris).sum()), q, slid)
         if best is None or best[0]:
-            got = second.result() if second is not None else None
-            q = got[0] if got is not None else \
-                turn_pillars(outer, inner, tris, topo, length, patience=40, fan=fan)
+            got = None
+            if second is not None:
+                got = yield from _second_start(second)
+            if got is None:
+                q = yield from scaled(turn_pillars_step(outer, inner, tris, topo, length,
+                                                        patience=40, fan=fan), 0.7, 0.85)
+            else:
+                q = got[0]
             count = int(_improper(outer, q, tris).sum())
             if best is None or count < best[0]:
                 best = (count, q, inner)
@@ -578,6 +619,7 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
         if second is not None:
             second.close(wait=0)  # its result taken, or not wanted
     _count, q, slid = best
+    yield Progress(0.85, "putting the turned inner points back on the exo-surface")
     turned = np.linalg.norm(q - slid, axis=1) > 1e-9
     q = move_toward(outer, q, slid, tris, turned)
     if wall is not None:
@@ -605,9 +647,11 @@ def fix_locally(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray,
     bad = _improper(outer, q, triangles) & fixable
     shortened = np.zeros(n, bool)
     steps = int(np.ceil(np.log(max(shortest, 1e-3)) / np.log(0.9)))
-    for _ in range(steps):
+    for k in range(steps):
         if not bad.any():
             break
+        yield Progress(0.9, f"shortening the pillars of {int(bad.sum())} prisms, by 10% "
+                       f"for the {k + 1}. time")
         shrink = np.zeros(n, bool)
         shrink[triangles[bad].ravel()] = True
         shortened |= shrink
