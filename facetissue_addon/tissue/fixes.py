@@ -381,7 +381,7 @@ def untangle(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray, length
         # the three corners of every prism at once: the objective is evaluated thousands
         # of times on a few hundred prisms, where numpy's per-call cost is most of it
         q = unpack(x)
-        inside = q[prisms]  # (P, 3, 3)
+        inside = np.take(q, prisms, axis=0)  # (P, 3, 3)
         w = corners - inside  # the pillars
         e1, e2 = inside[:, 1] - inside[:, 0], inside[:, 2] - inside[:, 0]
         n_in = _last_cross(e1, e2)
