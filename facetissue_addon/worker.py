@@ -69,10 +69,13 @@ def serve(task: str, stdin, stdout) -> None:
     if not module.startswith("."):
         raise ValueError(f"a task is a module of this package, not {module!r}")
     run = getattr(importlib.import_module(module, __package__), name)
-    stdout.write(HELLO)
-    stdout.flush()
-    while stdin.read(1) == b"D":
-        write_arrays(stdout, *run(*read_arrays(stdin)))
+    try:
+        stdout.write(HELLO)
+        stdout.flush()
+        while stdin.read(1) == b"D":
+            write_arrays(stdout, *run(*read_arrays(stdin)))
+    except BrokenPipeError:  # the client went away (a result it no longer wanted): done
+        pass
 
 
 def _package_dir(name: str) -> str | None:
@@ -107,7 +110,9 @@ class Worker:
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-s", "-P", "-m", f"{package}.worker", task],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=root)
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=root,
+                # no console window flashing up beside Blender on Windows
+                creationflags=getattr(subprocess, "CREATE_NO_WINDOW", 0))
         except OSError:  # no Python executable to run (an embedded build): run it here
             self.proc = None
             return

@@ -61,6 +61,24 @@ def test_only_the_cores_own_modules_are_tasks():
         core.worker.serve("os:system", io.BytesIO(b""), io.BytesIO())
 
 
+def test_a_worker_whose_client_went_away_ends_quietly():
+    """Its results written to a pipe no one reads any more: it ends, without a traceback
+    in Blender's console (the GUI session fails on one)."""
+
+    class Gone(io.BytesIO):
+        def write(self, data):
+            raise BrokenPipeError
+
+    rng = np.random.default_rng(1)
+    request = io.BytesIO()
+    request.write(b"D")
+    core.worker.write_arrays(request, rng.normal(size=(20, 3)),
+                             rng.integers(0, 20, size=(30, 3)).astype(np.int32),
+                             np.array([0.5]))
+    request.seek(0)
+    core.worker.serve(".ct.decimation:simplify_arrays", request, Gone())
+
+
 def test_closing_now_kills_a_busy_worker_at_once():
     """A result no one wants (LOCAL's second start when the first has done it): closed
     with no wait, the worker is killed and reaped, not waited for."""
