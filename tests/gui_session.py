@@ -355,6 +355,8 @@ def tissue_step():
         return 1.0
     if state["ticks"] == 7:
         if s.tissue_report == state["report"] and state.setdefault("fix_waits", 0) < 20:
+            if not state["fix_waits"]:
+                screenshot("gui_fix_progress.png")  # the status bar's bar, while it runs
             state["fix_waits"] += 1
             state["ticks"] -= 1  # not done yet: this tick again
             return 0.5
