@@ -45,15 +45,24 @@ def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def relative_jacobians(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(F, 6) corner Jacobians over |triangle normal| x |pillar|: the sine of each
     pillar's angle to its triangle's plane (positive when proper)."""
-    a, b, c = (outer[triangles[:, k]] for k in range(3))
-    ai, bi, ci = (inner[triangles[:, k]] for k in range(3))
-    out = []
-    for n in (_last_cross(b - a, c - a), _last_cross(bi - ai, ci - ai)):
-        ln = np.linalg.norm(n, axis=1)
-        for p in (a - ai, b - bi, c - ci):
-            out.append(np.einsum("ij,ij->i", n, p)
-                       / np.maximum(ln * np.linalg.norm(p, axis=1), 1e-300))
-    return np.stack(out, axis=1)
+    a, b, c, pillars, lengths = _corners_and_pillars(outer, inner, triangles)
+    ai, bi, ci = (np.take(inner, triangles[:, k], axis=0) for k in range(3))
+    return np.stack(_sines(_last_cross(b - a, c - a), pillars, lengths)
+                    + _sines(_last_cross(bi - ai, ci - ai), pillars, lengths), axis=1)
+
+
+def _corners_and_pillars(outer, inner, triangles):
+    """The face triangles' corners, the pillars from ``inner`` at each and their lengths."""
+    a, b, c = (np.take(outer, triangles[:, k], axis=0) for k in range(3))
+    pillars = [corner - np.take(inner, triangles[:, k], axis=0)
+               for k, corner in enumerate((a, b, c))]
+    return a, b, c, pillars, [np.linalg.norm(p, axis=1) for p in pillars]
+
+
+def _sines(normal, pillars, lengths):
+    ln = np.linalg.norm(normal, axis=1)
+    return [np.einsum("ij,ij->i", normal, p) / np.maximum(ln * lp, 1e-300)
+            for p, lp in zip(pillars, lengths)]
 
 
 MID_LAYER = 0.5  # the fascia's place down each pillar in the mass-spring model
@@ -65,7 +74,11 @@ def _improper(outer, inner, triangles, margin=MARGIN):
     model splits each prism into are proper too."""
     bad = (relative_jacobians(outer, inner, triangles) <= margin).any(axis=1)
     mid = outer + MID_LAYER * (inner - outer)
-    return bad | (relative_jacobians(outer, mid, triangles)[:, 3:] <= margin).any(axis=1)
+    # the middle triangle's corners only (its face triangle's are the prism's own)
+    _a, _b, _c, pillars, lengths = _corners_and_pillars(outer, mid, triangles)
+    am, bm, cm = (np.take(mid, triangles[:, k], axis=0) for k in range(3))
+    low = np.stack(_sines(_last_cross(bm - am, cm - am), pillars, lengths), axis=1)
+    return bad | (low <= margin).any(axis=1)
 
 
 def stored_inverted(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray) -> np.ndarray:
