@@ -685,11 +685,12 @@ def test_thickness_from_a_scan_run_is_the_ct_skin_runs(bpy_scene, siemens_face, 
 
 @pytest.mark.slow
 @pytest.mark.data(MEDIAPIPE_OBJ)
-def test_local_on_a_real_heads_tissue_as_measured(bpy_scene, tmp_path):
+def test_local_on_a_real_heads_tissue_as_measured(bpy_scene, tmp_path, monkeypatch):
     """Issue 21's LOCAL on a real head: VTK's headsq (tests/data) through the headless
     pipeline, MediaPipe's face adapted onto its CT skin, T_max 30 mm. Its nose-base
     pillars end on the exo-surface's fill over the nasal aperture (docs/limits.md): they
-    are shortened, and the tissue loses 8.3% (the goal is 5%)."""
+    are shortened, and the tissue loses 8.3% (the goal is 5%). Both of LOCAL's starts
+    are needed here: the one run in the worker gives what it gives in this process."""
     ct = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
     r = ops("pipeline").run_pipeline(str(ct), str(MEDIAPIPE_OBJ), str(tmp_path / "headsq.blend"),
                                      None, max_thickness=0.03)
@@ -699,3 +700,25 @@ def test_local_on_a_real_heads_tissue_as_measured(bpy_scene, tmp_path):
     assert fixed and abs(float(fixed[1]) - 8.81) <= 0.03
     shortened = re.search(r"(\d+) pillars shortened as a last resort, by (\d+)%", r["fix"])
     assert shortened and abs(int(shortened[1]) - 25) <= 2 and abs(int(shortened[2]) - 74) <= 3
+    # the tissue rebuilt: here both starts are needed, and the second one's turn from the
+    # worker is the same to the last bit as the one made in this process after the first
+    bpy = bpy_scene
+    assert bpy.ops.facetissue.build_tissue(max_thickness=0.03) == {'FINISHED'}
+    scene_tissue = __import__(f"{ft.__name__}.scene.tissue", fromlist=["x"])
+    outer, inner, tris = scene_tissue.read_tissue(scene_tissue.tissue_object(bpy.context))
+    wall, on_wall = ops("tissue_ops").FACETISSUE_OT_fix_inverted._wall(bpy.context, inner)
+    worker, fixes = core_module("worker"), core_module("fixes")
+    taken = []
+    result = worker.Worker.result
+
+    def spy(self):
+        taken.append(result(self))
+        return taken[-1]
+
+    monkeypatch.setattr(worker.Worker, "result", spy)
+    beside = fixes.fix_locally(outer, inner, tris, wall, on_wall)
+    monkeypatch.undo()
+    here = fixes.fix_locally(outer, inner, tris, wall, on_wall, parallel=False)
+    assert len(taken) == 1 and taken[0] is not None
+    np.testing.assert_array_equal(beside.inner, here.inner)
+    assert beside.summary == here.summary == r["fix"]
