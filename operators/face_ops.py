@@ -92,8 +92,7 @@ class FACETISSUE_OT_adapt_face(JobOperator, bpy.types.Operator):
                            result.adaptation.normals)
         a = result.adaptation
         s.adapt_report = f"{a.summary()}; start {result.start_text}"
-        if a.flipped:
-            self.report({'WARNING'}, s.adapt_report)
+        self.warn = bool(a.flipped)
         return s.adapt_report
 
 

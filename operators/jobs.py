@@ -52,11 +52,13 @@ class JobOperator:
 
     Subclasses define ``make_step(context)`` (returns the generator; raise
     FaceTissueError for bad input) and ``finish(context, result)`` (writes
-    Blender data, returns the report text), and a hidden ``use_modal`` property:
-    invoked from the UI the job runs modal, from a script or ``blender -b`` to the end.
+    Blender data, returns the report text; sets ``warn`` when it is a warning), and a
+    hidden ``use_modal`` property: invoked from the UI the job runs modal, from a script
+    or ``blender -b`` to the end.
     """
 
     job_title = "Face Tissue"
+    warn = False
     _timer = None
     _step = None
     _last_print = -1.0
@@ -90,8 +92,12 @@ class JobOperator:
             return {'CANCELLED'}
         finally:
             wm.progress_end()
-        self.report({'INFO'}, self.finish(context, result))
+        self._report_finished(context, result)
         return {'FINISHED'}
+
+    def _report_finished(self, context, result):
+        text = self.finish(context, result)
+        self.report({'WARNING'} if self.warn else {'INFO'}, text)
 
     def _print_progress(self, p: Progress):
         if bpy.app.background and (p.fraction - self._last_print >= 0.1 or p.fraction >= 1.0):
@@ -147,7 +153,7 @@ class JobOperator:
             p = next(self._step)
         except StopIteration as done:
             self._end(context)
-            self.report({'INFO'}, self.finish(context, done.value))
+            self._report_finished(context, done.value)
             return {'FINISHED'}
         except FaceTissueError as e:
             self._end(context)

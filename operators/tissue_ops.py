@@ -251,8 +251,7 @@ class FACETISSUE_OT_fix_inverted(JobOperator, bpy.types.Operator):
             thickness, inverted = update_tissue(obj, outer, fix.inner, tris)
         refresh_face(context, thickness, inverted)
         context.scene.facetissue.tissue_report = fix.summary
-        if fix.after:
-            self.report({'WARNING'}, fix.summary)
+        self.warn = bool(fix.after)
         return fix.summary
 
     @staticmethod
