@@ -91,7 +91,6 @@ class Worker:
     path; ``submit`` queues its arrays, ``result`` gives the results in order."""
 
     def __init__(self, task: str, needs: tuple[str, ...] = ("numpy",)):
-        self.task = task
         self.proc = None
         self._results: queue.Queue = queue.Queue()
         self._sent = 0
@@ -99,14 +98,14 @@ class Worker:
         self._greeted = threading.Event()
         if not os.path.basename(sys.executable).lower().startswith("python"):
             return  # an embedding whose executable is not Python (Blender itself): here
-        # this package's folder and each needed package's go on the worker's path
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        # the core by its own folder's name, whatever package Blender loaded it under;
+        # the folder holding it and each needed package's go on the worker's path
+        here = os.path.dirname(os.path.abspath(__file__))
+        root, package = os.path.dirname(here), os.path.basename(here)
         paths = [root] + [p for p in map(_package_dir, needs) if p]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(
             dict.fromkeys(paths + [p for p in [env.get("PYTHONPATH")] if p]))
-        # the core by its own folder's name, whatever package Blender loaded it under
-        package = os.path.basename(os.path.dirname(os.path.abspath(__file__)))
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-s", "-P", "-m", f"{package}.worker", task],

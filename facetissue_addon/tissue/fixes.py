@@ -13,7 +13,7 @@ from ..errors import FaceTissueError
 from ..geometry import bvh_closest
 from ..progress import Progress, Step, run, scaled
 from ..threads import one_blas_thread
-from ..worker import Worker
+from ..worker import WAIT, Worker
 from .prisms import Topology, fan_fronts, inverted_prisms, topology
 
 # -- fixing inverted prisms --------------------------------------------------------------------
@@ -24,7 +24,6 @@ from .prisms import Topology, fan_fronts, inverted_prisms, topology
 # inverted prism when the fix's arrays have none.
 MARGIN = 1e-3
 KEEPS = ("THICKNESS", "BONE")
-WORKER_WAIT = 120.0  # seconds LOCAL waits for its second start before turning here
 
 
 def _last_cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -536,8 +535,8 @@ def untangle_shortened(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarr
 
 def _second_start(second: Worker) -> Step[list | None]:
     """The worker's turned inner points, waited for between progress reports (so a
-    cancel ends the wait); None when the worker died or hangs."""
-    deadline = time.monotonic() + WORKER_WAIT
+    cancel ends the wait); None when the worker died or hangs (past the worker's WAIT)."""
+    deadline = time.monotonic() + WAIT
     while not second.ready():
         if time.monotonic() > deadline or not second.alive:
             return None
@@ -663,8 +662,8 @@ def fix_locally_step(outer: np.ndarray, inner: np.ndarray, triangles: np.ndarray
     for k in range(steps):
         if not bad.any():
             break
-        yield Progress(0.9, f"shortening the pillars of {int(bad.sum())} prisms, by 10% "
-                       f"for the {k + 1}. time")
+        yield Progress(0.9, f"shortening the pillars of {int(bad.sum())} prisms by 10% "
+                       f"(round {k + 1})")
         shrink = np.zeros(n, bool)
         shrink[triangles[bad].ravel()] = True
         shortened |= shrink
