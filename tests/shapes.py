@@ -14,6 +14,19 @@ def grid(nx, ny, x0, x1, y0, y1):
     return x.ravel(), y.ravel(), tris
 
 
+def wavy_sheet(n=40, seed=0):
+    """(verts, faces int32) a wavy open n x n grid: quadrics that differ everywhere, and a
+    border to keep (decimation's test mesh)."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[:n, :n].astype(np.float64)
+    z = np.sin(x / 5.0) * np.cos(y / 7.0) * 3 + rng.normal(0, 0.05, x.shape)
+    verts = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    k = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    faces = np.concatenate([np.column_stack([k, k + 1, k + n]),
+                            np.column_stack([k + 1, k + n + 1, k + n])]).astype(np.int32)
+    return verts, faces
+
+
 def plane_wall(size=0.2, z=0.0):
     """A square at height z facing +z: the wall below a face."""
     x, y, t = grid(3, 3, -size, size, -size, size)

@@ -7,18 +7,7 @@ import os
 import numpy as np
 import pytest
 from conftest import core
-
-
-def _open_sheet(n=40, seed=0):
-    """A wavy open grid: quadrics that differ everywhere, and a border to keep."""
-    rng = np.random.default_rng(seed)
-    y, x = np.mgrid[:n, :n].astype(np.float64)
-    z = np.sin(x / 5.0) * np.cos(y / 7.0) * 3 + rng.normal(0, 0.05, x.shape)
-    verts = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
-    k = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
-    faces = np.concatenate([np.column_stack([k, k + 1, k + n]),
-                            np.column_stack([k + 1, k + n + 1, k + n])]).astype(np.int32)
-    return verts, faces
+from shapes import wavy_sheet
 
 
 def _border(faces):
@@ -29,7 +18,7 @@ def _border(faces):
 
 def test_the_worker_gives_exactly_what_decimating_here_gives():
     d = core.decimation
-    sheets = [_open_sheet(40, 0), _open_sheet(30, 1)]
+    sheets = [wavy_sheet(40, 0), wavy_sheet(30, 1)]
     here = [d.simplify(v, f, 0.75) for v, f in sheets]
     worker = d.DecimationWorker()
     try:
@@ -56,7 +45,7 @@ def test_the_worker_gives_exactly_what_decimating_here_gives():
 
 def test_a_dead_worker_gives_none_and_takes_no_more():
     d = core.decimation
-    v, f = _open_sheet(20)
+    v, f = wavy_sheet(20)
     worker = d.DecimationWorker()
     proc = worker.proc
     assert worker.submit(v, f, 0.5)
@@ -70,7 +59,7 @@ def test_a_dead_worker_gives_none_and_takes_no_more():
 
 def test_closing_with_a_chunk_in_hand_ends_the_process():
     d = core.decimation
-    v, f = _open_sheet(120)
+    v, f = wavy_sheet(120)
     worker = d.DecimationWorker()
     proc = worker.proc
     worker.submit(v, f, 0.9)
@@ -89,7 +78,7 @@ def _chunks(worker):
 @pytest.mark.parametrize("kill_after", [None, 0, 1])
 def test_chunks_decimated_by_the_worker_or_here_are_identical(kill_after):
     d = core.decimation
-    sheets = [_open_sheet(30, k) for k in range(4)]
+    sheets = [wavy_sheet(30, k) for k in range(4)]
 
     held = []
 
@@ -141,7 +130,7 @@ def test_a_process_that_is_not_the_worker_is_never_sent_a_chunk(monkeypatch, tmp
     monkeypatch.setattr(core.worker, "HELLO_WAIT", 0.5)
     worker = d.DecimationWorker()
     assert worker.alive
-    v, f = _open_sheet(10)
+    v, f = wavy_sheet(10)
     assert not worker.submit(v, f, 0.5)
     assert not worker.alive and worker.proc is None
     monkeypatch.setattr(core.worker.sys, "executable", "/usr/bin/blender")
@@ -159,7 +148,7 @@ def test_a_chunk_is_decimated_at_aggressiveness_8_with_its_border_kept():
     (measured on head CTs); the border is kept so the next chunk welds on."""
     import fast_simplification
 
-    v, f = _open_sheet(40, 0)
+    v, f = wavy_sheet(40, 0)
     want_v, want_f = fast_simplification.simplify(v, f, target_reduction=0.75, agg=8,
                                                   preserve_border=True)
     got_v, got_f = core.decimation.simplify(v, f, 0.75)

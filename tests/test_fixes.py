@@ -417,19 +417,14 @@ def test_one_crossed_pillar_of_a_small_patch_is_turned_back():
 
 
 
-def _done(value):
-    """A step that reports nothing and gives ``value``."""
-    yield from ()
-    return value
-
-
 def test_the_last_resort_shortens_by_10_percent_at_a_time(monkeypatch):
     """The one prism at s = 1 with turning left out (it would right it): every pillar of
     the inverted prism 10% shorter, once, and the prism is proper (s = 0.9 is below
     0.999); not below ``shortest`` of its length: 0.95, or 0.9995 (below the margin still,
     though not inverted)."""
     fx = core.fixes
-    monkeypatch.setattr(fx, "turn_pillars_step", lambda outer, q, *args, **kw: _done(q.copy()))
+    monkeypatch.setattr(fx, "turn_pillars_step",
+                        lambda outer, q, *args, **kw: core.progress.at_once(q.copy))
     lengths = np.linalg.norm(PILLARS, axis=1)
     for shortest, factor, after in ((None, 0.9, 0), (0.95, 0.95, 0), (0.9995, 0.9995, 0)):
         kw = {} if shortest is None else {"shortest": shortest}  # by default down to 0

@@ -6,6 +6,7 @@ import io
 import numpy as np
 import pytest
 from conftest import core
+from shapes import wavy_sheet
 
 
 def test_arrays_cross_a_pipe_exactly():
@@ -84,13 +85,8 @@ def test_closing_now_kills_a_busy_worker_at_once():
     with no wait, the worker is killed and reaped, not waited for."""
     import time
 
-    d = core.decimation
-    y, x = np.mgrid[:300, :300].astype(np.float64)
-    verts = np.column_stack([x.ravel(), y.ravel(), np.sin(x.ravel() / 5)])
-    k = (np.arange(299)[:, None] * 300 + np.arange(299)[None, :]).ravel()
-    faces = np.concatenate([np.column_stack([k, k + 1, k + 300]),
-                            np.column_stack([k + 1, k + 301, k + 300])]).astype(np.int32)
-    worker = d.DecimationWorker()
+    verts, faces = wavy_sheet(300)
+    worker = core.decimation.DecimationWorker()
     proc = worker.proc
     assert worker.submit(verts, faces, 0.99)
     t0 = time.perf_counter()
