@@ -152,6 +152,9 @@ def local(blend: str) -> dict:
     outer, inner, tris = scene.read_tissue(scene.tissue_object(bpy.context))
     wall, on_wall = ops.FACETISSUE_OT_fix_inverted._wall(bpy.context, inner)
     out = {"prisms": len(tris)}
+    # once untimed: scipy's optimiser imported, caches warm, so the first timed run is
+    # not charged for them
+    fixes.fix_locally(outer, inner, tris, wall, on_wall, parallel=False)
     for name, run in (("beside", lambda: fixes.fix_locally(outer, inner, tris, wall, on_wall)),
                       ("serial", lambda: fixes.fix_locally(outer, inner, tris, wall, on_wall,
                                                            parallel=False)),
