@@ -690,7 +690,8 @@ def test_local_on_a_real_heads_tissue_as_measured(bpy_scene, tmp_path, monkeypat
     pipeline, MediaPipe's face adapted onto its CT skin, T_max 30 mm. Its nose-base
     pillars end on the exo-surface's fill over the nasal aperture (docs/limits.md): they
     are shortened, and the tissue loses 8.3% (the goal is 5%). Both of LOCAL's starts
-    are needed here: the one run in the worker gives what it gives in this process."""
+    are needed here: the one run in the worker gives what it gives in this process. And
+    that head's own skin as a fine, noisy face: LOCAL thins it by 17.5%, as measured."""
     ct = ROOT / "tests" / "data" / "headsq_quarter_raw.nrrd"
     r = ops("pipeline").run_pipeline(str(ct), str(MEDIAPIPE_OBJ), str(tmp_path / "headsq.blend"),
                                      None, max_thickness=0.03)
@@ -722,3 +723,69 @@ def test_local_on_a_real_heads_tissue_as_measured(bpy_scene, tmp_path, monkeypat
     assert len(taken) == 1 and taken[0] is not None
     np.testing.assert_array_equal(beside.inner, here.inner)
     assert beside.summary == here.summary == r["fix"]
+    # The hard case (docs/limits.md): headsq's own CT skin cut to its face and decimated,
+    # a fine and noisy face, over the same exo-surface with the same cap.
+    md = __import__(f"{ft.__name__}.scene.meshes", fromlist=["x"])
+    s = bpy.context.scene.facetissue
+    sv, sf = md.world_vertices(s.ct_skin).astype(np.float64), md.mesh_triangles(s.ct_skin.data)
+    middle = md.world_vertices(s.face).mean(axis=0)
+    c = sv[sf].mean(axis=1)
+    keep = (c[:, 1] < middle[1] + 0.02) & (np.abs(c[:, 2] - middle[2]) < 0.09) \
+        & (np.abs(c[:, 0] - middle[0]) < 0.07)
+    used = np.unique(sf[keep])
+    remap = np.full(len(sv), -1)
+    remap[used] = np.arange(len(used))
+    fv, ff = core_module("surfaces").decimate(sv[used], remap[sf[keep]], 6000)
+    tis = core_module("prisms")
+    from mathutils.bvhtree import BVHTree
+
+    ev = md.world_vertices(s.exo_surface).astype(np.float64)
+    bvh = BVHTree.FromPolygons(ev.tolist(), md.mesh_triangles(s.exo_surface.data).tolist())
+    seed = tis.seed_surface(fv, ff)
+    built = tis.build(seed, tis.cast_rays(seed, bvh), max_thickness=0.03)
+    wall = fixes.Wall(bvh)
+    on_wall = np.linalg.norm(wall.project(built.inner) - built.inner, axis=1) < 1e-5
+    fine = fixes.fix_locally(fv, built.inner, ff, wall, on_wall)
+    print(f"headsq's own skin as the face ({len(fv)} vertices): {fine.summary}")
+    # measured: 3,108 vertices, 1,436 -> 14 inverted (11 where the face folds), 9.47 ->
+    # 7.81 mm, 340 pillars shortened by 85%
+    assert len(fv) == 3108 and fine.before == 1436
+    assert abs(fine.after - 14) <= 2 and abs(fine.unfixable - 11) <= 2
+    assert abs(fine.mean_before / MM - 9.47) <= 0.01 and abs(fine.mean_after / MM - 7.81) <= 0.05
+    assert abs(fine.shortened - 340) <= 15 and abs(fine.shortened_by - 0.85) <= 0.03
+
+
+@pytest.mark.slow
+@pytest.mark.data(MEDIAPIPE_OBJ)
+def test_local_on_mediapipe_over_the_phantom_thins_it_as_measured(bpy_scene, tmp_path):
+    """The GUI session's face (docs/limits.md): the synthetic phantom's CT (1.5 x 1.2 x
+    1.2 mm voxels), MediaPipe's face placed by ICP and adapted onto its CT skin, a 20 mm
+    cap. LOCAL rights every prism but thins the nose's base and the lower lip: their
+    pillars cross between skin and bone, and only shortening rights them."""
+    bpy = bpy_scene
+    vol = core_module("progress").run(core_module("phantom").HeadPhantom(
+        spacing=(1.5, 1.2, 1.2)).volume())
+    core_module("progress").run(core_module("phantom").write_dicom_series(vol, str(tmp_path)))
+    assert bpy.ops.facetissue.import_ct(filepath=str(tmp_path), target_faces=20000) \
+        == {'FINISHED'}
+    assert bpy.ops.facetissue.height_map(resolution_theta=256, resolution_height=256) \
+        == {'FINISHED'}
+    bpy.ops.facetissue.new_masks()
+    assert bpy.ops.facetissue.build_exo_surface(fill='BIHARMONIC') == {'FINISHED'}
+    s = bpy.context.scene.facetissue
+    assert bpy.ops.facetissue.import_scan(filepath=str(MEDIAPIPE_OBJ), role='FACE') \
+        == {'FINISHED'}
+    ops("pipeline").centre_on(s.face, s.ct_skin)
+    assert bpy.ops.facetissue.refine_icp() == {'FINISHED'}
+    assert bpy.ops.facetissue.adapt_face(target='CT_SKIN') == {'FINISHED'}
+    assert bpy.ops.facetissue.build_tissue(max_thickness=0.02) == {'FINISHED'}
+    assert bpy.ops.facetissue.fix_inverted(method='LOCAL') == {'FINISHED'}
+    print(f"phantom, MediaPipe adapted, 20 mm cap: {s.tissue_report}")
+    # measured: 47 -> 0 inverted, 15.00 -> 13.60 mm (-9.3%), 56 pillars shortened by 73%
+    fixed = re.match(r"47 -> 0 inverted prisms, mean thickness 15.00 -> ([\d.]+) mm",
+                     s.tissue_report)
+    assert fixed and abs(float(fixed[1]) - 13.60) <= 0.05
+    shortened = re.search(r"(\d+) pillars shortened as a last resort, by (\d+)%",
+                          s.tissue_report)
+    assert shortened and abs(int(shortened[1]) - 56) <= 3 and abs(int(shortened[2]) - 73) <= 3
+
